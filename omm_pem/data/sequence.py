@@ -63,6 +63,8 @@ class Sequence:
         table (np.ndarray | None): (T, D) table root position per frame, mm (the centring origin).
         contact_source (str): ``"annotation"`` or ``"estimated"``.
         meta (dict): free-form JSON-serialisable metadata (subject, task, take, main action, file).
+        human_confidence (np.ndarray | None): (T, J) per-joint detection confidence; 0 marks a
+            joint that was not measured (its position is then 0, not an estimate).
     """
 
     name: str
@@ -80,6 +82,7 @@ class Sequence:
     table: np.ndarray | None = None
     contact_source: str = "annotation"
     meta: dict[str, Any] = field(default_factory=dict)
+    human_confidence: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         _set = object.__setattr__
@@ -130,6 +133,11 @@ class Sequence:
         table = None
         if self.table is not None:
             table = _float_array(self.table, (T, D), "table", where)
+        human_confidence = None
+        if self.human_confidence is not None:
+            human_confidence = _float_array(
+                self.human_confidence, (T, J), "human_confidence", where
+            )
         if self.contact_source not in CONTACT_SOURCES:
             raise ValueError(
                 f"{where}: contact_source: expected one of {CONTACT_SOURCES}, got {self.contact_source!r}"
@@ -145,6 +153,7 @@ class Sequence:
         _set(self, "object_extents", extents)
         _set(self, "table", table)
         _set(self, "meta", dict(self.meta))
+        _set(self, "human_confidence", human_confidence)
 
     # -- sizes ------------------------------------------------------------------------------
     @property
@@ -226,6 +235,7 @@ class Sequence:
                 table=data.get("table"),
                 contact_source=header["contact_source"],
                 meta=header["meta"],
+                human_confidence=data.get("human_confidence"),
             )
         except KeyError as exc:
             raise ValueError(f"{path}: Sequence file lacks the entry {exc}") from exc
@@ -256,7 +266,7 @@ def _to_arrays(seq: Sequence) -> dict[str, np.ndarray]:
         "objects": seq.objects,
         "contact": seq.contact,
     }
-    for key in ("fingers", "actions", "object_extents", "table"):
+    for key in ("fingers", "actions", "object_extents", "table", "human_confidence"):
         value = getattr(seq, key)
         if value is not None:
             arrays[key] = value
