@@ -27,7 +27,7 @@ KIT_MMM_MARKERS: tuple[str, ...] = (
     "RUPA", "RWPS", "RWTS", "STRN", "T10",
 )  # fmt: skip
 
-#: Finger joint codes of one MMM hand, in file order; the joint is ``{Left|Right}FingerJoint<code>``.
+#: Finger joint codes of one MMM hand, in file order: joint ``{Left|Right}FingerJoint<code>``.
 KIT_FINGER_JOINTS: tuple[str, ...] = (
     "11z", "12y", "13y", "11y", "21y", "22y", "23y", "21x", "31y", "32y", "33y", "41y", "42y",
     "43y", "41x", "51y", "52y", "53y", "51x",
@@ -58,6 +58,14 @@ _BIMACS_BONES = (
     ("RElbow", "RWrist"), ("Neck", "Nose"), ("Nose", "LEye"), ("LEye", "LEar"), ("Nose", "REye"),
     ("REye", "REar"),
 )  # fmt: skip
+
+
+def _check_side(side: object) -> int:
+    """``side`` as 0 or 1; bools and floats are refused because numpy and torch would index with
+    them silently (``True`` as a mask, ``1.0`` as an error far from the call)."""
+    if isinstance(side, bool) or not isinstance(side, (int, np.integer)) or side not in (0, 1):
+        raise ValueError(f"side: expected 0 (left) or 1 (right), got {side!r}")
+    return int(side)
 
 
 @dataclass(frozen=True)
@@ -158,8 +166,7 @@ class Skeleton:
         Shape:
             (J,) bool.
         """
-        if side not in (LEFT, RIGHT):
-            raise ValueError(f"side: expected 0 (left) or 1 (right), got {side!r}")
+        side = _check_side(side)
         keep = torch.ones(self.num_joints, dtype=torch.bool)
         keep[self.arm_index[side]] = False
         return keep
@@ -179,7 +186,7 @@ class Skeleton:
 
     def finger_joint_names(self, side: int) -> tuple[str, ...]:
         """Full MMM names of the finger joints of one hand."""
-        prefix = ("Left", "Right")[side]
+        prefix = ("Left", "Right")[_check_side(side)]
         return tuple(f"{prefix}FingerJoint{code}_joint" for code in self.finger_names)
 
     # -- presets -----------------------------------------------------------------------------
@@ -225,5 +232,7 @@ class Skeleton:
         """A preset by name: ``"kit_mmm"``, ``"bimacs"`` or ``"synthetic"``."""
         presets = {"kit_mmm": cls.kit_mmm, "bimacs": cls.bimacs, "synthetic": cls.synthetic}
         if name not in presets:
-            raise ValueError(f"name: unknown skeleton preset {name!r}; expected one of {sorted(presets)}")
+            raise ValueError(
+                f"name: unknown skeleton preset {name!r}; expected one of {sorted(presets)}"
+            )
         return presets[name](**kwargs)
