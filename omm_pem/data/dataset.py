@@ -168,9 +168,10 @@ def _with_bps(
             if mesh is not None:
                 code = basis.encode_mesh(mesh, num_samples=config.bps_samples, seed=0)
             elif seq.object_extents is not None:
-                key = tuple(seq.object_extents[i].tolist())
+                extents = seq.object_extents[i]
+                key = tuple(extents.tolist())
                 if key not in boxes:
-                    boxes[key] = basis.encode_box(seq.object_extents[i])
+                    boxes[key] = basis.encode_box(extents, num_samples=config.bps_samples)
                 code = boxes[key]
             else:
                 raise ValueError(
