@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .skeleton import LEFT, RIGHT, Skeleton
+from .skeleton import Skeleton, _check_side
 
 __all__ = ["UnimanualObservation", "mask_unimanual", "frozen_frame"]
 
@@ -67,8 +67,8 @@ def frozen_frame(contact: np.ndarray) -> int | None:
     distinct = np.unique(contact[held])
     if distinct.size > 1:
         raise ValueError(
-            f"contact: the masked hand touches {distinct.size} distinct objects {distinct.tolist()} "
-            "in one window; expected at most one"
+            f"contact: the masked hand touches {distinct.size} distinct objects "
+            f"{distinct.tolist()} in one window; expected at most one"
         )
     if distinct.size == 0:
         return None
@@ -97,8 +97,9 @@ def mask_unimanual(
         side (int): 0 masks the left arm, 1 the right.
         skeleton (Skeleton): names the arm joints of each side.
         fingers (np.ndarray | None): finger angles (T, 2, F); the masked hand's are zeroed.
-        initial_objects (np.ndarray | None): object markers at the start of the recording, (N, K, D),
-            used when the hand holds its object throughout; the window's first frame if omitted.
+        initial_objects (np.ndarray | None): object markers at the start of the recording,
+            (N, K, D), used when the hand holds its object throughout; the window's first frame
+            if omitted.
 
     Returns:
         UnimanualObservation: new arrays; the inputs are left untouched.
@@ -117,8 +118,7 @@ def mask_unimanual(
     human = np.asarray(human)
     objects = np.asarray(objects)
     contact = np.asarray(contact)
-    if side not in (LEFT, RIGHT):
-        raise ValueError(f"side: expected 0 (left) or 1 (right), got {side!r}")
+    side = _check_side(side)
     if human.ndim != 3 or human.shape[1] != skeleton.num_joints:
         raise ValueError(
             f"human: expected shape (T, {skeleton.num_joints}, D), got {human.shape}"
@@ -132,7 +132,15 @@ def mask_unimanual(
         raise ValueError(f"contact: expected an integer array, got dtype {contact.dtype}")
     N = objects.shape[1]
     if contact.max(initial=-1) >= N or contact.min(initial=-1) < -1:
-        raise ValueError(f"contact: values must lie in [-1, {N - 1}], got {contact.min()}..{contact.max()}")
+        raise ValueError(
+            f"contact: values must lie in [-1, {N - 1}], got {contact.min()}..{contact.max()}"
+        )
+    if initial_objects is not None:  # checked even when unused, so a bad value fails every window
+        initial_objects = np.asarray(initial_objects)
+        if initial_objects.shape != objects.shape[1:]:
+            raise ValueError(
+                f"initial_objects: expected shape {objects.shape[1:]}, got {initial_objects.shape}"
+            )
 
     masked_human = human.copy()
     masked_human[:, skeleton.arm_index[side].numpy()] = 0.0
@@ -152,16 +160,8 @@ def mask_unimanual(
     if frame is not None:
         masked_object = int(hand[hand >= 0][0])
         if frame == -1:
-            if initial_objects is not None:
-                initial_objects = np.asarray(initial_objects)
-                if initial_objects.shape != objects.shape[1:]:
-                    raise ValueError(
-                        f"initial_objects: expected shape {objects.shape[1:]}, got "
-                        f"{initial_objects.shape}"
-                    )
-                pose = initial_objects[masked_object]
-            else:
-                pose = objects[0, masked_object]
+            source = objects[0] if initial_objects is None else initial_objects
+            pose = source[masked_object]
         else:
             pose = objects[frame, masked_object]
         masked_objects[:, masked_object] = pose
