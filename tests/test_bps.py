@@ -245,3 +245,14 @@ def test_bad_inputs_raise_clear_errors():
         bps.encode_box([1.0, 1.0])
     with pytest.raises(ValueError, match="kind"):
         bps.encode_primitive("torus", [1.0, 1.0, 1.0])
+
+
+def test_public_name_and_docstring_example():
+    import doctest
+
+    import omm_pem
+    import omm_pem.bps
+
+    assert "BasisPointSet" in omm_pem.__all__ and omm_pem.BasisPointSet is BasisPointSet
+    result = doctest.testmod(omm_pem.bps, extraglobs={"np": np})
+    assert result.attempted >= 3 and result.failed == 0
