@@ -24,8 +24,9 @@ from .model.output import ForecastOutput, StageOutput
 from .skeleton import Skeleton
 
 __all__ = [
-    "COLUMNS", "RECONSTRUCTION", "REDUCTIONS", "UNITS_MM", "point_error", "human_error",
-    "object_error", "object_categories", "contact_correct", "pooled_mean", "MetricAccumulator",
+    "COLUMNS", "RECONSTRUCTION", "REDUCTIONS", "UNITS_MM", "point_distances", "point_error",
+    "human_error", "object_error", "object_categories", "contact_correct", "pooled_mean",
+    "MetricAccumulator",
 ]  # fmt: skip
 
 #: Column names: reconstruction, forecast from the reconstruction, forecast from the true past.
@@ -43,18 +44,37 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...] | dict) -> Non
         raise ValueError(f"{name}: expected one of {list(choices)}, got {value!r}")
 
 
-def point_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean Euclidean distance over the points of each entity (``metrics.md`` §2).
+def point_distances(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Euclidean distance ‖p̂ − p‖₂ of every point, in float64.
 
     Shape:
-        pred, target: (..., P, D); returns (...), float64.
+        pred, target: (..., P, D); returns (..., P).
     """
     if pred.shape != target.shape:
         raise ValueError(
             f"pred: expected the target's shape {tuple(target.shape)}, got {tuple(pred.shape)}"
         )
-    diff = pred.to(torch.float64) - target.to(torch.float64)
-    return torch.linalg.vector_norm(diff, dim=-1).mean(dim=-1)
+    return torch.linalg.vector_norm(pred.to(torch.float64) - target.to(torch.float64), dim=-1)
+
+
+def point_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean Euclidean distance (not squared) over the points of each entity (``metrics.md`` §2).
+
+    Shape:
+        pred, target: (..., P, D); returns (...), float64.
+    """
+    return point_distances(pred, target).mean(dim=-1)
+
+
+def _joint_mean(distances: torch.Tensor, joints: torch.Tensor | None) -> torch.Tensor:
+    """Mean over all joints, or over ``joints`` ((A,) shared or (B, A) per window)."""
+    if joints is not None:
+        B, T, _ = distances.shape
+        joints = joints.to(distances.device)
+        if joints.dim() == 1:
+            joints = joints.expand(B, -1)
+        distances = distances.gather(2, joints[:, None, :].expand(B, T, -1))  # (B, T, A)
+    return distances.mean(dim=-1)
 
 
 def human_error(
@@ -65,13 +85,7 @@ def human_error(
     Shape:
         pred, target: (B, T, J, D); joints: (A,) or (B, A) long; returns (B, T) float64.
     """
-    if joints is not None:
-        B, T, _, D = target.shape
-        if joints.dim() == 1:
-            joints = joints.expand(B, -1)
-        index = joints.to(target.device)[:, None, :, None].expand(B, T, -1, D)  # (B, T, A, D)
-        pred, target = pred.gather(2, index), target.gather(2, index)
-    return point_error(pred, target)
+    return _joint_mean(point_distances(pred, target), joints)
 
 
 def object_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -215,10 +229,14 @@ class _Tally:
         self.window_sum, self.windows = self._window_terms(values, mask)
 
     @staticmethod
-    def _window_terms(values: torch.Tensor, mask: torch.Tensor | None) -> tuple[float, int]:
+    def _window_terms(
+        values: torch.Tensor, mask: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        # tensors, not Python numbers: no device synchronisation per batch
         sums, counts = _sums(values, mask, keep=0)  # (B,) each
         has_items = counts > 0
-        return float((sums[has_items] / counts[has_items]).sum()), int(has_items.sum())
+        means = torch.where(has_items, sums / counts.clamp(min=1), torch.zeros_like(sums))
+        return means.sum(), has_items.sum()
 
     def add(self, values: torch.Tensor, mask: torch.Tensor | None, where: str) -> None:
         sums, counts = _sums(values, mask, keep=1)
@@ -321,13 +339,14 @@ class MetricAccumulator:
         if self.three_way and batch.is_distractor is None:
             raise ValueError("batch.is_distractor: required with three_way=True, got None")
         scale = batch.unit_mm / UNITS_MM[self.units]  # model units -> report units
-        self._add(column, "human", human_error(stage.human, human) * scale, None)
+        distances = point_distances(stage.human, human) * scale  # (B, T, J), once for both keys
+        self._add(column, "human", _joint_mean(distances, None), None)
         if self.arm_index is not None:
             if column == RECONSTRUCTION:
                 arms = self.arm_index[batch.side.cpu()]  # (B, A): the masked arm
             else:
                 arms = self.arm_index.reshape(-1)  # (2A,): both arms
-            self._add(column, "human_arm", human_error(stage.human, human, arms) * scale, None)
+            self._add(column, "human_arm", _joint_mean(distances, arms), None)
         categories = object_categories(
             contact, batch.object_mask, column=column, side=batch.side,
             visible_object=self.visible_object,
@@ -374,8 +393,8 @@ class MetricAccumulator:
                 tally = self._tallies[column].get(key)
                 items = 0 if tally is None else int(tally.counts.sum())
                 if self.aggregate == "per_window":
-                    windows = 0 if tally is None else tally.windows
-                    values[key] = None if tally is None else _mean(tally.window_sum, windows)
+                    windows = 0 if tally is None else int(tally.windows)
+                    values[key] = None if tally is None else _mean(float(tally.window_sum), windows)
                     values[f"{key}_windows"] = windows
                 else:
                     values[key] = None if tally is None else _mean(float(tally.sums.sum()), items)
