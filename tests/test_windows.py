@@ -62,6 +62,20 @@ def test_resample_clamps_ends_and_rejects_bad_rate():
         resample_times(times, 0.0)
 
 
+def test_resample_keeps_undetected_joints_undetected():
+    seq = make_sequence(raw_rate=25.0, duration=3.0)
+    confidence = np.ones((seq.num_frames, 53))
+    confidence[10, 4] = 0.0  # raw t = 0.4 s: grid frame 4 lies on it
+    confidence[22, 7] = 0.0  # raw t = 0.88 s: grid frame 9 (0.9 s) blends it with t = 0.92 s
+    human = seq.human.copy()
+    human[confidence == 0] = 0.0
+    out = resample(seq.replace(human=human, human_confidence=confidence))
+    undetected = np.argwhere(out.human_confidence == 0).tolist()
+    assert undetected == [[4, 4], [9, 7]]
+    assert (out.human[out.human_confidence == 0] == 0).all()
+    assert (out.human_confidence[out.human_confidence > 0] == 1).all()
+
+
 # -- window starts and centring --------------------------------------------------------------
 @FAST
 @given(frames=st.integers(0, 200), observed=st.integers(1, 12), future=st.integers(1, 25),

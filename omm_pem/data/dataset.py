@@ -60,6 +60,8 @@ class WindowDataset(Dataset):
         train: bool = True,
         seed: int = 0,
     ) -> None:
+        if int(seed) < 0:
+            raise ValueError(f"seed: expected a non-negative integer, got {seed}")
         self.config = config = config if config is not None else WindowConfig()
         self.train = bool(train)
         self.seed = int(seed)
@@ -84,6 +86,8 @@ class WindowDataset(Dataset):
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch whose draws training uses (call before iterating each epoch)."""
+        if int(epoch) < 0:
+            raise ValueError(f"epoch: expected a non-negative integer, got {epoch}")
         self.epoch = int(epoch)
 
     def locate(self, index: int) -> tuple[int, int, int]:

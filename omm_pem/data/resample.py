@@ -39,6 +39,14 @@ def resample_times(times: np.ndarray, rate: float = 10.0) -> np.ndarray:
     return times[0] + np.arange(count, dtype=np.float64) / rate
 
 
+def _brackets(times: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw samples i, i + 1 around each query and the weight w of sample i + 1, in [0, 1]."""
+    right = np.searchsorted(times, query, side="right").clip(1, len(times) - 1)
+    left = right - 1
+    weight = ((query - times[left]) / (times[right] - times[left])).clip(0.0, 1.0)
+    return left, right, weight
+
+
 def interpolate(times: np.ndarray, values: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Linear interpolation of all channels of ``values`` at once, with clamped ends.
 
@@ -58,12 +66,28 @@ def interpolate(times: np.ndarray, values: np.ndarray, query: np.ndarray) -> np.
     values = np.asarray(values, dtype=np.float64)
     if values.shape[0] == 1:
         return np.repeat(values, len(query), axis=0)
-    right = np.searchsorted(times, query, side="right").clip(1, len(times) - 1)
-    left = right - 1
-    weight = ((query - times[left]) / (times[right] - times[left])).clip(0.0, 1.0)
+    left, right, weight = _brackets(times, query)
     weight = weight.reshape((-1,) + (1,) * (values.ndim - 1))
     lo, hi = values[left], values[right]
     return lo + weight * (hi - lo)
+
+
+def _with_confidence(
+    times: np.ndarray, human: np.ndarray, confidence: np.ndarray, query: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolate detected joints; a frame that draws on an undetected sample stays undetected.
+
+    An undetected joint has confidence 0 and position 0 (``Sequence``), so blending it would
+    invent a position: such frames keep confidence 0 and position 0.
+    """
+    pose, conf = interpolate(times, human, query), interpolate(times, confidence, query)
+    if len(times) > 1:
+        left, right, weight = _brackets(times, query)
+        w = weight[:, None]
+        missing = ((confidence[left] == 0) & (w < 1)) | ((confidence[right] == 0) & (w > 0))
+        conf[missing] = 0.0
+        pose[missing] = 0.0
+    return pose, conf
 
 
 def _previous_sample(times: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -74,9 +98,10 @@ def _previous_sample(times: np.ndarray, query: np.ndarray) -> np.ndarray:
 def resample(sequence: Sequence, rate: float = 10.0) -> Sequence:
     """Resample every stream of a recording at ``rate`` frames per second (A.10.2).
 
-    Continuous streams (human, fingers, objects, table) are linearly interpolated at t0 + k / rate;
-    contact and actions take the value of the segment containing each time. A recording that is
-    already on that grid is returned as it is.
+    Continuous streams (human, fingers, objects, table, human confidence) are linearly
+    interpolated at t0 + k / rate; contact and actions take the value of the segment containing
+    each time. A joint is interpolated only between detected samples (confidence > 0), otherwise
+    it stays undetected (0). A recording already on that grid is returned as it is.
 
     Args:
         sequence (Sequence): a recording at any (possibly irregular) sampling.
@@ -104,13 +129,19 @@ def resample(sequence: Sequence, rate: float = 10.0) -> Sequence:
     def lerp(values: np.ndarray | None) -> np.ndarray | None:
         return None if values is None else interpolate(times, values, query)
 
+    confidence = sequence.human_confidence
+    if confidence is None:
+        human = lerp(sequence.human)
+    else:
+        human, confidence = _with_confidence(times, sequence.human, confidence, query)
     return sequence.replace(
         times=query,
-        human=lerp(sequence.human),
+        human=human,
         objects=lerp(sequence.objects),
         fingers=lerp(sequence.fingers),
         table=lerp(sequence.table),
         contact=sequence.contact[nearest],
         actions=None if sequence.actions is None else sequence.actions[nearest],
+        human_confidence=confidence,
         meta=meta,
     )
