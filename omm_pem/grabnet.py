@@ -1,0 +1,212 @@
+r"""The refiner Φ: a deterministic GrabNet CoarseNet that places an arm on an object.
+
+Taheri et al., "GRAB: A Dataset of Whole-Body Human Grasping of Objects", ECCV 2020 (CoarseNet), as
+modified by Razali & Demiris (AAAI 2024, eqs. 7 and 15): no encoder, no latent, no sampling, and the
+output is the arm of side s rather than the hand:
+
+.. math::
+    \hat{y}_{\Phi,s,i} = \Phi([y \circ m,\ x_i,\ \mathrm{BPS}_i,\ s])            \quad (7, 15)
+
+The network is CoarseNet's decoder without z: ``X0 = [BN(BPS_i), condition]``, two residual blocks,
+the second seeing ``X0`` again, and a linear head. Its input is object-centric: the kept joints of
+``y ∘ m`` and the object's markers are expressed relative to the object's centroid c_i, and c_i is
+added back to the predicted arm, so translating the pose and the object by a vector translates the
+refined arm by the same vector (``tests/test_grabnet.py``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ._checks import check_dims, check_long
+
+__all__ = ["GrabNetRefiner", "ResBlock", "MaskedBatchNorm1d"]
+
+
+class MaskedBatchNorm1d(nn.BatchNorm1d):
+    """BatchNorm1d whose training statistics come from the rows with ``row_weight`` 1 only.
+
+    Padded objects and rows excluded from the loss must not enter the statistics
+    (``grabnet_bps.md`` §4.4); weighting instead of indexing avoids a device synchronisation.
+    """
+
+    def forward(self, x: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
+        if row_weight is None or not self.training:
+            return super().forward(x)
+        w = row_weight.to(x.dtype)[:, None]  # (R, 1)
+        n = w.sum()
+        safe_n = n.clamp_min(1.0)
+        mean = (x * w).sum(0) / safe_n
+        var = ((x - mean) ** 2 * w).sum(0) / safe_n
+        with torch.no_grad():
+            momentum = self.momentum * (n > 1).to(x.dtype)
+            unbiased = var * n / (n - 1).clamp_min(1.0)
+            self.running_mean.lerp_(mean.detach(), momentum)
+            self.running_var.lerp_(unbiased.detach(), momentum)
+            self.num_batches_tracked.add_(1)
+        out = (x - mean) * torch.rsqrt(var + self.eps)
+        return out * self.weight + self.bias if self.affine else out
+
+
+class ResBlock(nn.Module):
+    """CoarseNet's residual block: Linear–BN–act–Linear–BN plus a skip, then the activation.
+
+    Args:
+        in_features (int): Fin.
+        out_features (int): Fout.
+        hidden (int): width of the inner layer.
+        negative_slope (float): LeakyReLU slope. Default 0.2.
+
+    Shape:
+        x: (R, Fin) -> (R, Fout)
+    """
+
+    def __init__(self, in_features: int, out_features: int, hidden: int, negative_slope: float = 0.2):
+        super().__init__()
+        self.fc1 = nn.Linear(in_features, hidden)
+        self.bn1 = MaskedBatchNorm1d(hidden)
+        self.fc2 = nn.Linear(hidden, out_features)
+        self.bn2 = MaskedBatchNorm1d(out_features)
+        self.skip = None if in_features == out_features else nn.Linear(in_features, out_features)
+        self.negative_slope = negative_slope
+
+    def forward(self, x: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
+        act = self.negative_slope
+        h = F.leaky_relu(self.bn1(self.fc1(x), row_weight), act)
+        h = self.bn2(self.fc2(h), row_weight)
+        skip = x if self.skip is None else F.leaky_relu(self.skip(x), act)
+        return F.leaky_relu(skip + h, act)
+
+
+class GrabNetRefiner(nn.Module):
+    r"""Deterministic CoarseNet Φ over an object's Basis Point Set (eqs. 7, 15).
+
+    Args:
+        num_joints (int): J.
+        dims (int): D, coordinates of the pose and the object markers.
+        markers (int): K, markers per object.
+        arm_index (Tensor): (2, A) joint indices of the left and right arm (``Skeleton.arm_index``).
+        bps_size (int): P, Basis Point Set length; 0 switches the BPS input off. Default 512.
+        fingers (int): F, finger angles of the hand of side s refined with the arm. Default 0.
+        label_dim (int): width of an optional object label input. Default 0.
+        hidden (int): ResBlock inner width H. Default 128.
+        width (int): ResBlock output width W. Default 256.
+        centre (str): object-centric frame: ``"xyz"`` (default), ``"horizontal"`` (vertical
+            component of the centroid zeroed, as the authors' release does; needs D = 3) or
+            ``"none"``.
+
+    Shape:
+        - context: (R, J, D), the pose y; the joints of both arms are ignored (masked with m)
+        - markers: (R, K, D), the object x_i
+        - bps: (R, P), or None when ``bps_size == 0``
+        - side: (R,) long, 0 left / 1 right
+        - label: (R, label_dim) or None
+        - row_weight: (R,) in {0, 1} or None, rows that enter the BatchNorm statistics
+        - output: (R, A·D + F), the arm joints of side s (absolute), then its finger angles
+
+    Example:
+        >>> from omm_pem import Skeleton
+        >>> skel = Skeleton.kit_mmm()
+        >>> phi = GrabNetRefiner(53, 3, 4, skel.arm_index, bps_size=16, fingers=19).eval()
+        >>> phi(torch.randn(5, 53, 3), torch.randn(5, 4, 3), torch.rand(5, 16),
+        ...     torch.tensor([0, 1, 0, 1, 1])).shape
+        torch.Size([5, 46])
+    """
+
+    def __init__(
+        self,
+        num_joints: int,
+        dims: int,
+        markers: int,
+        arm_index: torch.Tensor,
+        bps_size: int = 512,
+        fingers: int = 0,
+        label_dim: int = 0,
+        hidden: int = 128,
+        width: int = 256,
+        centre: str = "xyz",
+    ) -> None:
+        super().__init__()
+        arm_index = torch.as_tensor(arm_index, dtype=torch.long)
+        if arm_index.dim() != 2 or arm_index.shape[0] != 2:
+            raise ValueError(f"arm_index: expected shape (2, A), got {tuple(arm_index.shape)}")
+        if centre not in ("xyz", "horizontal", "none"):
+            raise ValueError(f"centre: expected 'xyz', 'horizontal' or 'none', got {centre!r}")
+        if centre == "horizontal" and dims != 3:
+            raise ValueError(f"centre: 'horizontal' needs dims = 3, got dims = {dims}")
+        self.num_joints, self.dims, self.markers = num_joints, dims, markers
+        self.bps_size, self.fingers, self.label_dim = bps_size, fingers, label_dim
+        self.centre = centre
+        keep = torch.ones(num_joints, dtype=torch.bool)
+        keep[arm_index.flatten()] = False
+        self.register_buffer("arm_index", arm_index, persistent=False)
+        self.register_buffer("keep", keep, persistent=False)  # the paper's m
+        self.out_features = arm_index.shape[1] * dims + fingers
+        cond = num_joints * dims + markers * dims + 2 + label_dim
+        in0 = bps_size + cond
+        self.bps_norm = MaskedBatchNorm1d(bps_size) if bps_size > 0 else None
+        self.block1 = ResBlock(in0, width, hidden)
+        self.block2 = ResBlock(width + in0, width, hidden)
+        self.head = nn.Linear(width, self.out_features)
+
+    def forward(
+        self,
+        context: torch.Tensor,
+        markers: torch.Tensor,
+        bps: torch.Tensor | None,
+        side: torch.Tensor,
+        label: torch.Tensor | None = None,
+        row_weight: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Refine the arm of ``side`` for each row; see the class docstring for shapes."""
+        self._check(context, markers, bps, side, label)
+        centroid = self._centroid(markers)  # (R, D)
+        kept = self.keep[:, None]  # (J, 1)
+        local_pose = torch.where(kept, context - centroid[:, None], 0.0)  # (R, J, D)
+        local_markers = markers - centroid[:, None]  # (R, K, D)
+        parts = [local_pose.flatten(1), local_markers.flatten(1), F.one_hot(side, 2).to(context.dtype)]
+        if self.label_dim:
+            parts.append(label)
+        if self.bps_norm is not None:
+            parts.insert(0, self.bps_norm(bps, row_weight))
+        x0 = torch.cat(parts, dim=-1)  # (R, P + cond)
+        h = self.block1(x0, row_weight)
+        h = self.block2(torch.cat([x0, h], dim=-1), row_weight)
+        out = self.head(h)  # (R, A·D + F)
+        arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
+        arm = arm + centroid[:, None]  # back to the input frame
+        return torch.cat([arm.flatten(1), out[:, self.out_features - self.fingers :]], dim=-1)
+
+    def _centroid(self, markers: torch.Tensor) -> torch.Tensor:
+        centroid = markers.mean(dim=1)  # (R, D)
+        if self.centre == "none":
+            return torch.zeros_like(centroid)
+        if self.centre == "horizontal":
+            return centroid * centroid.new_tensor([1.0, 1.0, 0.0])
+        return centroid
+
+    def _check(self, context, markers, bps, side, label) -> None:
+        check_dims("context", context, 3, "(R, J, D)", last=self.dims)
+        if context.shape[1] != self.num_joints:
+            raise ValueError(f"context: expected (R, {self.num_joints}, {self.dims}), got {tuple(context.shape)}")
+        check_dims("markers", markers, 3, "(R, K, D)", last=self.dims)
+        R = context.shape[0]
+        if markers.shape[:2] != (R, self.markers):
+            raise ValueError(f"markers: expected ({R}, {self.markers}, {self.dims}), got {tuple(markers.shape)}")
+        if self.bps_size:
+            if bps is None:
+                raise ValueError(f"bps: expected a (R, {self.bps_size}) tensor, got None")
+            check_dims("bps", bps, 2, "(R, P)", last=self.bps_size)
+            if bps.shape[0] != R:
+                raise ValueError(f"bps: expected {R} rows like context, got {bps.shape[0]}")
+        check_long("side", side, 1, "(R,)")
+        if side.shape[0] != R:
+            raise ValueError(f"side: expected {R} rows like context, got {side.shape[0]}")
+        if self.label_dim and (label is None or label.shape != (R, self.label_dim)):
+            got = None if label is None else tuple(label.shape)
+            raise ValueError(f"label: expected shape ({R}, {self.label_dim}), got {got}")
+
+    def extra_repr(self) -> str:
+        return f"bps_size={self.bps_size}, out_features={self.out_features}, centre={self.centre!r}"

@@ -1,0 +1,192 @@
+r"""A generic graph GRU over a complete graph of the real entities (eqs. 1 and 9).
+
+Razali & Demiris, AAAI 2024. Each entity j (objects first, human last) has an encoding v_j^t; one
+round of EdgeConv message passing with max aggregation (Wang et al., "Dynamic Graph CNN", 2019)
+feeds a GRU:
+
+.. math::
+    g_j^t = \mathrm{GRU}\Big(\max_{j' \in \mathcal{N}(j)} [v_j^t,\ v_{j'}^t - v_j^t];\ g_j^{t-1}\Big)  \quad (9)
+
+Eq. 1 prints the pair as ``[v_{j'}, v_j − v_{j'}]``; as in the authors' code, this module uses the
+form of eq. 9 for both stages. With the identity edge function the max decomposes exactly:
+``max_j' [v_j, v_j' − v_j] = [v_j, (max_{j' ≠ j} v_j') − v_j]`` (subtracting v_j is monotone, so
+the rounding agrees too). The ``"dense"`` path computes it from the largest and second-largest
+value per channel, O(N) per graph; the ``"pyg"`` path runs PyG's ``EdgeConv`` over an edge list and
+is the reference that the dense path is tested against. As with PyG's empty max, a node without
+neighbours (a scene with a single real entity) receives a zero message; padded slots send nothing and
+output zeros.
+
+Messages at step t depend only on the encodings of step t, so :meth:`GraphGRU.encode` passes the
+messages of a whole window in one call and runs the GRU once; :meth:`GraphGRU.step` advances one
+step for autoregressive decoding.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._checks import check_bool_mask, check_dims
+
+__all__ = ["GraphGRU", "complete_graph_edge_index", "edge_messages"]
+
+
+def complete_graph_edge_index(node_mask: torch.Tensor) -> torch.Tensor:
+    """Edges of B disjoint complete graphs over the real nodes, without self-loops.
+
+    Node j of graph b is numbered ``b * E + j``; edges run source → target (PyG's default flow).
+
+    Args:
+        node_mask (Tensor): (B, E) bool, True for a real node.
+
+    Returns:
+        Tensor: (2, M) long edge index.
+
+    Example:
+        >>> complete_graph_edge_index(torch.tensor([[True, True, False]])).tolist()
+        [[1, 0], [0, 1]]
+    """
+    check_bool_mask("node_mask", node_mask, 2, "(B, E)")
+    B, E = node_mask.shape
+    eye = torch.eye(E, dtype=torch.bool, device=node_mask.device)
+    pairs = node_mask[:, :, None] & node_mask[:, None, :] & ~eye  # (B, target, source)
+    b, target, source = pairs.nonzero(as_tuple=True)
+    return torch.stack([b * E + source, b * E + target])
+
+
+def edge_messages(v: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
+    """Dense EdgeConv with identity edge function and max aggregation on complete graphs.
+
+    Args:
+        v (Tensor): node encodings, (..., E, C).
+        node_mask (Tensor): (..., E) bool, broadcastable against ``v``'s leading shape.
+
+    Returns:
+        Tensor: ``[v_j, max_{j' ≠ j} v_j' − v_j]`` per node, (..., E, 2C); zeros on padded nodes and
+        on nodes without neighbours, as PyG's empty max aggregation gives.
+    """
+    mask = node_mask.unsqueeze(-1)  # (..., E, 1)
+    neg = torch.finfo(v.dtype).min
+    masked = torch.where(mask, v, neg)
+    top1, arg = masked.max(dim=-2, keepdim=True)  # (..., 1, C)
+    top2 = masked.scatter(-2, arg, neg).amax(dim=-2, keepdim=True)  # second largest
+    nodes = torch.arange(v.shape[-2], device=v.device).view(-1, 1)  # (E, 1)
+    others = torch.where(nodes == arg, top2, top1)  # (..., E, C): max over j' != j
+    has_neighbour = mask & (node_mask.sum(-1, keepdim=True) >= 2).unsqueeze(-1)
+    return torch.where(has_neighbour, torch.cat([v, others - v], dim=-1), 0.0)
+
+
+class GraphGRU(nn.Module):
+    r"""EdgeConv (max) over the complete entity graph followed by a GRU (eqs. 1, 9).
+
+    Args:
+        in_channels (int): C, width of the node encodings v_j.
+        hidden_channels (int): H, width of g_j.
+        message (str): ``"dense"`` (default, fast) or ``"pyg"`` (PyG ``EdgeConv`` reference).
+        learn_init (bool): initial state g^{-T1-1} = Linear(messages of the first step), as in the
+            authors' code; False starts from zeros. Default True.
+
+    Shape:
+        - v: (B, T, E, C) for :meth:`encode`, (B, E, C) for :meth:`step`
+        - node_mask: (B, E) bool
+        - outputs: (B, T, E, H) and the last state (B, E, H); zeros on padded nodes
+
+    Example:
+        >>> gru = GraphGRU(8, 16)
+        >>> out, h = gru.encode(torch.randn(2, 5, 4, 8), torch.ones(2, 4, dtype=torch.bool))
+        >>> out.shape, h.shape
+        (torch.Size([2, 5, 4, 16]), torch.Size([2, 4, 16]))
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        hidden_channels: int,
+        message: str = "dense",
+        learn_init: bool = True,
+    ) -> None:
+        super().__init__()
+        if message not in ("dense", "pyg"):
+            raise ValueError(f"message: expected 'dense' or 'pyg', got {message!r}")
+        self.in_channels, self.hidden_channels, self.message = in_channels, hidden_channels, message
+        self.gru = nn.GRU(2 * in_channels, hidden_channels, batch_first=True)
+        self.init = nn.Linear(2 * in_channels, hidden_channels) if learn_init else None
+        self._conv = None
+
+    def reset_parameters(self) -> None:
+        """Re-initialise the GRU and the initial-state layer."""
+        self.gru.reset_parameters()
+        if self.init is not None:
+            self.init.reset_parameters()
+
+    def messages(self, v: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
+        """Max-aggregated EdgeConv messages for one or many steps, (..., E, 2C)."""
+        if self.message == "dense":
+            return edge_messages(v, node_mask.view(node_mask.shape[0], *([1] * (v.dim() - 3)), -1))
+        return self._pyg_messages(v, node_mask)
+
+    def _pyg_messages(self, v: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
+        from torch_geometric.nn import EdgeConv
+
+        if self._conv is None:
+            self._conv = EdgeConv(nn.Identity(), aggr="max")
+        lead, (E, C) = v.shape[:-2], v.shape[-2:]
+        mask = node_mask.view(node_mask.shape[0], *([1] * (v.dim() - 3)), E).expand(*lead, E)
+        flat_mask = mask.reshape(-1, E)  # (G, E), one graph per sample and step
+        edge_index = complete_graph_edge_index(flat_mask)
+        out = self._conv(v.reshape(-1, C), edge_index).view(*lead, E, 2 * C)
+        return torch.where(mask.unsqueeze(-1), out, 0.0)
+
+    def initial_state(self, first_messages: torch.Tensor) -> torch.Tensor:
+        """g before the first step, (B, E, H), from the first step's messages (B, E, 2C)."""
+        if self.init is None:
+            return first_messages.new_zeros(*first_messages.shape[:-1], self.hidden_channels)
+        return self.init(first_messages)
+
+    def encode(
+        self,
+        v: torch.Tensor,
+        node_mask: torch.Tensor,
+        h: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run a whole window: one message-passing call for all T steps, one GRU call.
+
+        Args:
+            v (Tensor): (B, T, E, C).
+            node_mask (Tensor): (B, E) bool.
+            h (Tensor | None): state to continue from, (B, E, H); None uses :meth:`initial_state`.
+
+        Returns:
+            tuple[Tensor, Tensor]: g for every step (B, T, E, H) and the last state (B, E, H).
+        """
+        self._check(v, node_mask, 4)
+        B, T, E, _ = v.shape
+        m = self.messages(v, node_mask)  # (B, T, E, 2C)
+        if h is None:
+            h = self.initial_state(m[:, 0])
+        seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
+        out, last = self.gru(seq, h.reshape(1, B * E, -1))
+        keep = node_mask[:, None, :, None]
+        out = torch.where(keep, out.view(B, E, T, -1).transpose(1, 2), 0.0)  # (B, T, E, H)
+        return out, torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
+
+    def step(self, v: torch.Tensor, node_mask: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """Advance one step: (B, E, C) encodings and state (B, E, H) -> new state (B, E, H)."""
+        self._check(v, node_mask, 3)
+        B, E, _ = v.shape
+        m = self.messages(v, node_mask)  # (B, E, 2C)
+        _, last = self.gru(m.reshape(B * E, 1, -1), h.reshape(1, B * E, -1))
+        return torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
+
+    def _check(self, v: torch.Tensor, node_mask: torch.Tensor, ndim: int) -> None:
+        layout = "(B, T, E, C)" if ndim == 4 else "(B, E, C)"
+        check_dims("v", v, ndim, layout, last=self.in_channels)
+        check_bool_mask("node_mask", node_mask, 2, "(B, E)")
+        if node_mask.shape != (v.shape[0], v.shape[-2]):
+            raise ValueError(
+                f"node_mask: expected shape ({v.shape[0]}, {v.shape[-2]}) matching v, got "
+                f"{tuple(node_mask.shape)}"
+            )
+
+    def extra_repr(self) -> str:
+        return f"{self.in_channels}, {self.hidden_channels}, message={self.message!r}"

@@ -1,0 +1,236 @@
+r"""``BimanualForecaster``: the paper's two-stage reconstruct-then-forecast network (Fig. 2).
+
+Razali & Demiris, AAAI 2024. Stage 1 (reconstruction, eqs. 1–8) encodes the unimanual window with
+F_enc, gates the objects with an OMM (positions) and restores the masked arm with a PEM (one side).
+Stage 2 (forecasting, eqs. 9–17, its own weights) encodes the bimanual past — the reconstruction,
+or the ground truth for the 0:2* column — with F_dec and rolls out T2 steps: an OMM on object
+displacements, Ψ on pose displacements, and a PEM refining both arms, left then right; the outputs
+are fed back (eq. 9).
+
+Training uses teacher forcing: the forecasting stage sees the true previous frame, so all T2 steps
+are decoded in one batched call (the GRU runs once over T1 + T2 − 1 frames). Evaluation rolls out
+autoregressively from the model's own predictions.
+
+Switches: ``use_modules=False`` (plain MLP heads, the "w/o OMM + PEM" ablation),
+``ground_truth_labels=True`` in :meth:`forward` ("w/ GT": α and β from the labels),
+``past="ground_truth"`` (0:2*), and ``bimanual_input=True`` (no reconstruction stage).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..data.batch import Batch
+from ..graph_gru import GraphGRU
+from .config import ForecasterConfig
+from .heads import HeadOutput, StageHeads
+from .output import ForecastOutput, StageOutput
+
+__all__ = ["BimanualForecaster"]
+
+PAST_CHOICES = ("reconstruction", "ground_truth")
+
+
+class NodeEncoder(nn.Module):
+    """φ: one Linear per entity type, v_j = φ([x_j, l_j]) or φ([y, fingers]) (eq. 1)."""
+
+    def __init__(self, config: ForecasterConfig) -> None:
+        super().__init__()
+        c = config
+        self.objects = nn.Linear(c.markers * c.dims + c.num_classes, c.node_dim)
+        self.human = nn.Linear(c.num_joints * c.dims + 2 * c.fingers, c.node_dim)
+
+    def forward(self, human, fingers, objects, labels) -> torch.Tensor:
+        """(B, T, J, D), (B, T, 2, F) | None, (B, T, N, K, D), (B, N, C) -> (B, T, N+1, E)."""
+        B, T, N = objects.shape[:3]
+        lab = labels.unsqueeze(1).expand(B, T, N, labels.shape[-1])
+        v_obj = self.objects(torch.cat([objects.flatten(-2), lab], -1))  # (B, T, N, E)
+        h = human.flatten(-2) if fingers is None else torch.cat([human.flatten(-2), fingers.flatten(-2)], -1)
+        return torch.cat([v_obj, self.human(h).unsqueeze(2)], dim=2)
+
+
+def _rows(t: torch.Tensor | None) -> torch.Tensor | None:
+    """(B, T, ...) -> (B·T, ...)."""
+    return None if t is None else t.flatten(0, 1)
+
+
+def _repeat(t: torch.Tensor | None, T: int) -> torch.Tensor | None:
+    """(B, ...) -> (B·T, ...), the same value at every step."""
+    return None if t is None else t.unsqueeze(1).expand(t.shape[0], T, *t.shape[1:]).flatten(0, 1)
+
+
+def _stage_output(rows: list[HeadOutput] | HeadOutput, B: int, T: int, sides: torch.Tensor) -> StageOutput:
+    """Assemble per-row head outputs into (B, T, ...) tensors."""
+    names = ("human", "objects", "human_base", "object_proposal", "fingers", "fingers_base", "alpha",
+             "alpha_logit", "contact_logits", "beta", "refined")
+    values = {}
+    for name in names:
+        if isinstance(rows, list):
+            parts = [getattr(r, name) for r in rows]
+            values[name] = None if parts[0] is None else torch.stack(parts, dim=1)
+        else:
+            value = getattr(rows, name)
+            values[name] = None if value is None else value.view(B, T, *value.shape[1:])
+    return StageOutput(sides=sides, **values)
+
+
+class BimanualForecaster(nn.Module):
+    """The reference model: reconstruction (F_enc, OMM, PEM) then forecasting (F_dec, OMM, Ψ, PEM).
+
+    Args:
+        config (ForecasterConfig): sizes and switches; ``ForecasterConfig()`` is KIT MoCap.
+
+    Shape:
+        input: a :class:`~omm_pem.data.Batch`; output: :class:`~omm_pem.model.ForecastOutput` with
+        reconstruction (B, T1, ...) and forecast (B, T2, ...).
+
+    Example:
+        >>> cfg = ForecasterConfig(num_joints=53, fingers=0, num_objects=3, bps_size=0,
+        ...                        observed=2, future=3, node_dim=8, hidden=8, head_hidden=8,
+        ...                        refiner_hidden=8, refiner_width=8)
+        >>> model = BimanualForecaster(cfg)
+        >>> sum(p.numel() for p in model.parameters()) > 0
+        True
+    """
+
+    def __init__(self, config: ForecasterConfig | None = None) -> None:
+        super().__init__()
+        self.config = c = config or ForecasterConfig()
+        if not c.bimanual_input:
+            self.rec_encoder = NodeEncoder(c)
+            self.rec_gru = GraphGRU(c.node_dim, c.hidden, message=c.message)  # F_enc
+            self.rec_heads = StageHeads(c, displacement=False)
+        self.fc_encoder = NodeEncoder(c)
+        self.fc_gru = GraphGRU(c.node_dim, c.hidden, message=c.message)  # F_dec
+        self.fc_heads = StageHeads(c, displacement=True)
+
+    # -- public -----------------------------------------------------------------------------
+    def forward(
+        self,
+        batch: Batch,
+        *,
+        past: str = "reconstruction",
+        ground_truth_labels: bool = False,
+    ) -> ForecastOutput:
+        """Reconstruct the bimanual past, then forecast T2 steps.
+
+        Args:
+            batch (Batch): B windows.
+            past (str): ``"reconstruction"`` forecasts from the model's own reconstruction (0:2);
+                ``"ground_truth"`` from the true bimanual past (0:2*).
+            ground_truth_labels (bool): drive the OMM and PEM with ``batch.motion`` and
+                ``batch.contact`` (the "w/ GT" row).
+        """
+        if past not in PAST_CHOICES:
+            raise ValueError(f"past: expected one of {PAST_CHOICES}, got {past!r}")
+        self._check(batch)
+        rec = None if self.config.bimanual_input else self.reconstruct(batch, ground_truth_labels)
+        if rec is None or past == "ground_truth":
+            human, fingers, objects = batch.past("human"), batch.past("fingers"), batch.past("objects")
+        else:
+            human, fingers, objects = rec.human, rec.fingers, rec.objects
+        return ForecastOutput(rec, self.forecast(batch, human, fingers, objects, ground_truth_labels))
+
+    def reconstruct(self, batch: Batch, ground_truth_labels: bool = False) -> StageOutput:
+        """Stage 1 over the T1 observed frames: ȳ, x̄ -> bimanual y, x (eqs. 1–8)."""
+        B, T = batch.batch_size, batch.observed_steps
+        labels, entity_labels, mask = self._labels(batch)
+        obs_x = batch.observed_objects
+        v = self.rec_encoder(batch.observed_human, batch.observed_fingers, obs_x, labels)
+        g, _ = self.rec_gru.encode(v, self._node_mask(mask))  # (B, T1, N+1, H)
+        previous = torch.cat([obs_x[:, :1], obs_x[:, :-1]], dim=1)  # x̄^{t-1}, the first frame for t = -T1
+        sides = batch.side[:, None]  # (B, 1): the masked side
+        contact = torch.gather(batch.past("contact"), 2, sides[:, None].expand(B, T, 1))  # (B, T1, 1)
+        out = self.rec_heads(
+            _rows(g), _repeat(labels, T), _repeat(entity_labels, T), _repeat(mask, T),
+            _repeat(sides, T), _rows(previous), context_pose=_rows(batch.observed_human),
+            refiner_objects=_rows(batch.past("objects")) if self.training else None,
+            bps=_repeat(batch.bps, T),
+            alpha_override=_rows(batch.past("motion")) if ground_truth_labels else None,
+            contact_override=_rows(contact) if ground_truth_labels else None,
+            observed_pose=_rows(batch.observed_human), observed_fingers=_rows(batch.observed_fingers),
+        )  # fmt: skip
+        return _stage_output(out, B, T, sides)
+
+    def forecast(
+        self,
+        batch: Batch,
+        human: torch.Tensor,
+        fingers: torch.Tensor | None,
+        objects: torch.Tensor,
+        ground_truth_labels: bool = False,
+    ) -> StageOutput:
+        """Stage 2: encode the bimanual past (B, T1, ...) and roll out T2 steps (eqs. 9–17)."""
+        B, T1, T2 = batch.batch_size, batch.observed_steps, batch.future_steps
+        labels, entity_labels, mask = self._labels(batch)
+        node_mask = self._node_mask(mask)
+        sides = torch.tensor([[0, 1]], device=human.device).expand(B, 2)  # left, then right
+        fut_h, fut_f, fut_x = batch.future("human"), batch.future("fingers"), batch.future("objects")
+        motion = batch.future("motion") if ground_truth_labels else None
+        contact = batch.future("contact") if ground_truth_labels else None
+        if self.training and self.config.teacher_forcing:
+            cat = lambda a, b: None if a is None else torch.cat([a, b[:, :-1]], dim=1)  # noqa: E731
+            v = self.fc_encoder(cat(human, fut_h), cat(fingers, fut_f), cat(objects, fut_x), labels)
+            g, _ = self.fc_gru.encode(v, node_mask)  # (B, T1 + T2 - 1, N+1, H)
+            prev = lambda a, b: None if a is None else torch.cat([a[:, -1:], b[:, :-1]], dim=1)  # noqa: E731
+            out = self.fc_heads(
+                _rows(g[:, T1 - 1 :]), _repeat(labels, T2), _repeat(entity_labels, T2),
+                _repeat(mask, T2), _repeat(sides, T2), _rows(prev(objects, fut_x)),
+                previous_pose=_rows(prev(human, fut_h)), previous_fingers=_rows(prev(fingers, fut_f)),
+                refiner_objects=_rows(fut_x), bps=_repeat(batch.bps, T2),
+                alpha_override=_rows(motion), contact_override=_rows(contact),
+            )  # fmt: skip
+            return _stage_output(out, B, T2, sides)
+        _, h = self.fc_gru.encode(self.fc_encoder(human, fingers, objects, labels), node_mask)
+        prev_h, prev_f, prev_x = human[:, -1], None if fingers is None else fingers[:, -1], objects[:, -1]
+        steps: list[HeadOutput] = []
+        for k in range(T2):
+            out = self.fc_heads(
+                h, labels, entity_labels, mask, sides, prev_x, previous_pose=prev_h,
+                previous_fingers=prev_f, refiner_objects=fut_x[:, k] if self.training else None,
+                bps=batch.bps, alpha_override=None if motion is None else motion[:, k],
+                contact_override=None if contact is None else contact[:, k],
+            )  # fmt: skip
+            steps.append(out)
+            prev_h, prev_f, prev_x = out.human, out.fingers, out.objects
+            if k + 1 < T2:
+                step_f = None if prev_f is None else prev_f[:, None]
+                v = self.fc_encoder(prev_h[:, None], step_f, prev_x[:, None], labels)
+                h = self.fc_gru.step(v[:, 0], node_mask, h)
+        return _stage_output(steps, B, T2, sides)
+
+    def num_parameters(self) -> int:
+        """Trainable parameter count."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _labels(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Object labels (B, N, C), entity labels (B, N+1, C+1) with the human's own class, mask."""
+        labels, mask = batch.object_labels, batch.object_mask
+        B, N, C = labels.shape
+        human = labels.new_zeros(B, 1, C + 1)
+        human[..., C] = 1.0
+        entity = torch.cat([torch.cat([labels, labels.new_zeros(B, N, 1)], -1), human], dim=1)
+        return labels, entity, mask
+
+    @staticmethod
+    def _node_mask(object_mask: torch.Tensor) -> torch.Tensor:
+        return torch.cat([object_mask, object_mask.new_ones(object_mask.shape[0], 1)], dim=1)
+
+    def _check(self, batch: Batch) -> None:
+        c = self.config
+        J, D = batch.human.shape[-2:]
+        N, K = batch.objects.shape[2:4]
+        expected = {"num_joints": (J, c.num_joints), "dims": (D, c.dims), "num_objects": (N, c.num_objects),
+                    "markers": (K, c.markers), "num_classes": (batch.object_labels.shape[-1], c.num_classes),
+                    "observed": (batch.observed_steps, c.observed), "future": (batch.future_steps, c.future)}
+        for name, (got, want) in expected.items():
+            if got != want:
+                raise ValueError(f"batch: {name} is {got} but the model was built for {want}")
+        F = 0 if batch.fingers is None else batch.fingers.shape[-1]
+        if F != c.fingers:
+            raise ValueError(f"batch: fingers has {F} angles per hand but the model expects {c.fingers}")
+        P = 0 if batch.bps is None else batch.bps.shape[-1]
+        if c.use_modules and P != c.bps_size:
+            raise ValueError(f"batch: bps has {P} points but the model expects bps_size = {c.bps_size}")

@@ -1,0 +1,344 @@
+r"""The Pose Ensemble Module (PEM): refine an arm with the object its hand holds.
+
+Razali & Demiris, AAAI 2024, eqs. 5–8 (reconstruction, one side) and 13–17 (forecasting, both
+sides). A contact classifier picks, per side s, one of the N objects or "no contact"; a refiner Φ
+proposes the arm for every object; the selection replaces the arm of side s:
+
+.. math::
+    \hat{\beta}_s = \mathrm{GS}(c_s),\quad c_{s,j} = \varphi_{c_2}([g_j, l_j, s])          \quad (5, 13)
+
+    \hat{y}_\Psi = \Psi(g_h)\ (+\ \hat{y}^{t-1})                                           \quad (6, 14)
+
+    \hat{y}_{\Phi,s,i} = \Phi([y \circ m,\ x_i,\ \mathrm{BPS}_i,\ s])                       \quad (7, 15)
+
+    \hat{y} \leftarrow \hat{y} \circ m_s + \Big(\sum_i \hat{\beta}_{s,i}\, \hat{y}_{\Phi,s,i}
+        + \hat{\beta}_{s,h}\, \hat{y}\Big) \circ (1 - m_s)                                 \quad (8, 16, 17)
+
+GS is the straight-through Gumbel-Softmax in training and a deterministic argmax in evaluation.
+Sides are applied in the order given (left then right for eqs. 16–17). The arm is written with an
+index scatter, so every joint outside the refined arms equals the base pose bit for bit; padded
+objects get −inf logits and are never selected. In evaluation, with a hard selection, Φ can run for
+the selected object only (``selected_only``), which gives the same pose as running it for all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ._checks import check_bool_mask, check_dims, check_long, check_same
+from .grabnet import GrabNetRefiner
+from .omm import mlp
+
+__all__ = ["ContactClassifier", "PoseEnsembleModule", "PEMOutput"]
+
+
+class ContactClassifier(nn.Module):
+    r"""φ_c2: a logit per entity, conditioned on the side one-hot (eqs. 5, 13).
+
+    Args:
+        feature_dim (int): F.
+        label_dim (int): L.
+        hidden (int): hidden width. Default 256.
+        layers (int): Linear layers. Default 2.
+
+    Shape:
+        - features: (B, N+1, F), labels: (B, N+1, L), sides: (B, S) long, object_mask: (B, N)
+        - output: (B, S, N+1) logits; padded objects hold −inf, index N ("no contact") is finite
+    """
+
+    def __init__(self, feature_dim: int, label_dim: int, hidden: int = 256, layers: int = 2):
+        super().__init__()
+        self.net = mlp(feature_dim + label_dim + 2, hidden, 1, layers)
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        labels: torch.Tensor,
+        sides: torch.Tensor,
+        object_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        B, E, _ = features.shape
+        S = sides.shape[1]
+        s = F.one_hot(sides, 2).to(features.dtype)  # (B, S, 2)
+        x = torch.cat(
+            [
+                torch.cat([features, labels], -1).unsqueeze(1).expand(B, S, E, -1),
+                s.unsqueeze(2).expand(B, S, E, 2),
+            ],
+            dim=-1,
+        )  # (B, S, N+1, F+L+2)
+        logits = self.net(x).squeeze(-1)  # (B, S, N+1)
+        real = torch.cat([object_mask, object_mask.new_ones(B, 1)], dim=1)  # (B, N+1)
+        return logits.masked_fill(~real.unsqueeze(1), float("-inf"))
+
+
+@dataclass
+class PEMOutput:
+    """Result of :class:`PoseEnsembleModule`.
+
+    Attributes:
+        pose (Tensor): ŷ, the refined pose, (B, J, D).
+        fingers (Tensor | None): refined finger angles, (B, 2, F).
+        base_pose (Tensor): ŷ_Ψ, (B, J, D).
+        base_fingers (Tensor | None): Ψ's finger angles, (B, 2, F).
+        beta (Tensor): β̂, one-hot per side over N objects + "no contact", (B, S, N+1).
+        contact_logits (Tensor): c, (B, S, N+1); −inf on padded objects.
+        refined (Tensor | None): Φ for every (side, object), (B, S, N, A·D + F); zeros on padded
+            objects; None when only the selected object was refined.
+    """
+
+    pose: torch.Tensor
+    fingers: torch.Tensor | None
+    base_pose: torch.Tensor
+    base_fingers: torch.Tensor | None
+    beta: torch.Tensor
+    contact_logits: torch.Tensor
+    refined: torch.Tensor | None
+
+
+class PoseEnsembleModule(nn.Module):
+    r"""Pose Ensemble Module (eqs. 5–8, 13–17) around a pose decoder Ψ and a refiner Φ.
+
+    Args:
+        feature_dim (int): F, width of the per-entity features g_j.
+        label_dim (int): L, width of the entity labels l_j.
+        num_joints (int): J.
+        dims (int): D.
+        markers (int): K, markers per object.
+        arm_index (Tensor): (2, A) arm joint indices per side (``Skeleton.arm_index``).
+        fingers (int): finger angles per hand F_h carried with the pose (0: none). Default 0.
+        bps_size (int): P for Φ; 0 switches BPS off. Default 512.
+        refiner_hidden (int): Φ's ResBlock inner width. Default 128.
+        refiner_width (int): Φ's ResBlock output width. Default 256.
+        refiner_centre (str): Φ's object-centric frame, see :class:`GrabNetRefiner`.
+        classifier_hidden (int): φ_c2's hidden width. Default 256.
+        decoder (bool): build a Ψ MLP from the human feature g_h; without it the caller passes
+            ``base_pose``. Default True.
+        decoder_hidden (int): Ψ's hidden width. Default 256.
+        displacement (bool): Ψ predicts a displacement added to ``previous_pose`` (eq. 14).
+        tau (float): Gumbel-Softmax temperature. Default 1.0.
+        pack_objects (bool): run Φ on the real objects only (padded slots cost nothing). Default
+            True; False keeps shapes static (no host synchronisation) at the price of padded rows.
+
+    Shape:
+        - features: (B, N+1, F), objects first, human last
+        - labels: (B, N+1, L)
+        - objects: (B, N, K, D), the poses x_i that Φ conditions on
+        - object_mask: (B, N) bool
+        - sides: (B, S) long, sides to refine, applied in order (S = 1 or 2)
+        - base_pose / previous_pose / context_pose: (B, J, D); base_fingers / previous_fingers: (B, 2, F_h)
+        - bps: (B, N, P)
+        - contact_override: (B, S) long in [0, N] (N = no contact), the "w/ GT" selection
+        - output: :class:`PEMOutput`
+
+    Example:
+        >>> from omm_pem import Skeleton
+        >>> skel = Skeleton.kit_mmm(fingers=False)
+        >>> pem = PoseEnsembleModule(16, 4, 53, 3, 4, skel.arm_index, bps_size=8).eval()
+        >>> B, N = 2, 3
+        >>> out = pem(torch.randn(B, N + 1, 16), torch.zeros(B, N + 1, 4), torch.randn(B, N, 4, 3),
+        ...           torch.ones(B, N, dtype=torch.bool), torch.tensor([[0, 1], [0, 1]]),
+        ...           bps=torch.rand(B, N, 8))
+        >>> out.pose.shape, out.beta.shape
+        (torch.Size([2, 53, 3]), torch.Size([2, 2, 4]))
+    """
+
+    def __init__(
+        self,
+        feature_dim: int,
+        label_dim: int,
+        num_joints: int,
+        dims: int,
+        markers: int,
+        arm_index: torch.Tensor,
+        fingers: int = 0,
+        bps_size: int = 512,
+        refiner_hidden: int = 128,
+        refiner_width: int = 256,
+        refiner_centre: str = "xyz",
+        classifier_hidden: int = 256,
+        decoder: bool = True,
+        decoder_hidden: int = 256,
+        displacement: bool = False,
+        tau: float = 1.0,
+        pack_objects: bool = True,
+    ) -> None:
+        super().__init__()
+        if tau <= 0:
+            raise ValueError(f"tau: expected a positive temperature, got {tau}")
+        self.feature_dim, self.label_dim = feature_dim, label_dim
+        self.num_joints, self.dims, self.markers, self.fingers = num_joints, dims, markers, fingers
+        self.bps_size, self.displacement, self.tau = bps_size, displacement, tau
+        self.pack_objects = pack_objects
+        self.classifier = ContactClassifier(feature_dim, label_dim, classifier_hidden)  # φ_c2
+        self.refiner = GrabNetRefiner(  # Φ
+            num_joints, dims, markers, arm_index, bps_size, fingers,
+            hidden=refiner_hidden, width=refiner_width, centre=refiner_centre,
+        )  # fmt: skip
+        self.register_buffer("arm_index", torch.as_tensor(arm_index, dtype=torch.long), persistent=False)
+        out = num_joints * dims + 2 * fingers
+        self.decoder = mlp(feature_dim, decoder_hidden, out) if decoder else None  # Ψ
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        labels: torch.Tensor,
+        objects: torch.Tensor,
+        object_mask: torch.Tensor,
+        sides: torch.Tensor,
+        base_pose: torch.Tensor | None = None,
+        base_fingers: torch.Tensor | None = None,
+        previous_pose: torch.Tensor | None = None,
+        previous_fingers: torch.Tensor | None = None,
+        context_pose: torch.Tensor | None = None,
+        bps: torch.Tensor | None = None,
+        contact_override: torch.Tensor | None = None,
+        selected_only: bool | None = None,
+    ) -> PEMOutput:
+        """Decode, classify contact, refine and select; see the class docstring for shapes.
+
+        ``selected_only`` defaults to ``not self.training``: Φ then runs for the selected object
+        of each side only, and ``refined`` is None.
+        """
+        self._check(features, labels, objects, object_mask, sides, base_pose, contact_override)
+        if base_pose is None:
+            base_pose, base_fingers = self.decode(features[:, -1], previous_pose, previous_fingers)
+        context = base_pose if context_pose is None else context_pose
+        logits = self.classifier(features, labels, sides, object_mask)  # (B, S, N+1)
+        beta = self.select(logits, contact_override)
+        if selected_only is None:
+            selected_only = not self.training
+        N = objects.shape[1]
+        if selected_only:
+            refined_all = None
+            chosen = beta.argmax(-1)  # (B, S)
+            arms = self._refine_selected(context, objects, bps, sides, chosen, object_mask)
+            arms = torch.where((chosen < N)[..., None], arms, 0.0)  # (B, S, A·D + F)
+        else:
+            refined_all = self.refine_all(context, objects, bps, sides, object_mask)  # (B, S, N, ·)
+            arms = torch.einsum("bsn,bsna->bsa", beta[..., :N], refined_all)
+        exact = selected_only or not self.training or contact_override is not None
+        pose, fingers = base_pose, base_fingers
+        for k in range(sides.shape[1]):  # eqs. 16, 17: left, then right
+            pose, fingers = self._apply_side(pose, fingers, sides[:, k], arms[:, k], beta[:, k, N], exact)
+        return PEMOutput(pose, fingers, base_pose, base_fingers, beta, logits, refined_all)
+
+    def decode(
+        self,
+        human_feature: torch.Tensor,
+        previous_pose: torch.Tensor | None = None,
+        previous_fingers: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Ψ (eq. 6), or Ψ plus the previous pose in displacement mode (eq. 14)."""
+        if self.decoder is None:
+            raise ValueError("base_pose: this PEM has no decoder Ψ (decoder=False); pass base_pose")
+        out = self.decoder(human_feature)  # (B, J·D + 2F)
+        B, JD = out.shape[0], self.num_joints * self.dims
+        pose = out[:, :JD].view(B, self.num_joints, self.dims)
+        fingers = out[:, JD:].view(B, 2, self.fingers) if self.fingers else None
+        if self.displacement:
+            if previous_pose is None:
+                raise ValueError("previous_pose: required when the decoder predicts displacements")
+            pose = pose + previous_pose
+            if fingers is not None:
+                if previous_fingers is None:
+                    raise ValueError("previous_fingers: required with fingers in displacement mode")
+                fingers = fingers + previous_fingers
+        return pose, fingers
+
+    def select(self, logits: torch.Tensor, contact_override: torch.Tensor | None = None) -> torch.Tensor:
+        """β̂: straight-through Gumbel-Softmax in training, argmax in evaluation, or the override."""
+        if contact_override is not None:
+            return F.one_hot(contact_override, logits.shape[-1]).to(logits.dtype)
+        if self.training:
+            return F.gumbel_softmax(logits, tau=self.tau, hard=True, dim=-1)
+        return F.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)
+
+    def refine_all(
+        self,
+        context: torch.Tensor,
+        objects: torch.Tensor,
+        bps: torch.Tensor | None,
+        sides: torch.Tensor,
+        object_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """Φ for every (side, object) pair in one batched call, (B, S, N, A·D + F)."""
+        B, N = object_mask.shape
+        S = sides.shape[1]
+        rows = object_mask.unsqueeze(1).expand(B, S, N).reshape(-1)  # (B·S·N,)
+        b_idx = torch.arange(B, device=sides.device).view(B, 1, 1).expand(B, S, N).reshape(-1)
+        n_idx = torch.arange(N, device=sides.device).view(1, 1, N).expand(B, S, N).reshape(-1)
+        s_val = sides.unsqueeze(2).expand(B, S, N).reshape(-1)
+        out = context.new_zeros(B * S * N, self.refiner.out_features)
+        if self.pack_objects:
+            keep = rows.nonzero().squeeze(1)  # real objects only
+            b_idx, n_idx, s_val = b_idx[keep], n_idx[keep], s_val[keep]
+            weight = None
+        else:
+            weight = rows
+        refined = self.refiner(
+            context[b_idx], objects[b_idx, n_idx], None if bps is None else bps[b_idx, n_idx], s_val,
+            row_weight=weight,
+        )
+        if self.pack_objects:
+            out = out.index_copy(0, keep, refined)
+        else:
+            out = torch.where(rows[:, None], refined, 0.0)
+        return out.view(B, S, N, -1)
+
+    def _refine_selected(self, context, objects, bps, sides, chosen, object_mask) -> torch.Tensor:
+        B, S = chosen.shape
+        N = objects.shape[1]
+        b_idx = torch.arange(B, device=chosen.device).view(B, 1).expand(B, S).reshape(-1)
+        n_idx = chosen.clamp(max=N - 1).reshape(-1)
+        refined = self.refiner(
+            context[b_idx], objects[b_idx, n_idx], None if bps is None else bps[b_idx, n_idx],
+            sides.reshape(-1),
+        )
+        return refined.view(B, S, -1)
+
+    def _apply_side(self, pose, fingers, side, arm, no_contact, exact):
+        """Write the arm of ``side`` (eq. 8): Φ's arm where in contact, the current arm otherwise."""
+        B, D = pose.shape[0], self.dims
+        idx = self.arm_index[side]  # (B, A)
+        A = idx.shape[1]
+        idx3 = idx[..., None].expand(B, A, D)
+        current = torch.gather(pose, 1, idx3)  # (B, A, D)
+        coords = arm[:, : A * D].view(B, A, D)
+        w = no_contact.view(B, 1, 1)
+        new = torch.where(w > 0.5, current, coords) if exact else coords + w * current
+        pose = pose.scatter(1, idx3, new)
+        if fingers is not None and self.fingers:
+            fidx = side.view(B, 1, 1).expand(B, 1, self.fingers)
+            cur_f = torch.gather(fingers, 1, fidx)  # (B, 1, F)
+            new_f = arm[:, A * D :].view(B, 1, self.fingers)
+            w = no_contact.view(B, 1, 1)
+            new_f = torch.where(w > 0.5, cur_f, new_f) if exact else new_f + w * cur_f
+            fingers = fingers.scatter(1, fidx, new_f)
+        return pose, fingers
+
+    def _check(self, features, labels, objects, object_mask, sides, base_pose, contact_override):
+        check_dims("features", features, 3, "(B, N+1, F)", last=self.feature_dim)
+        check_dims("labels", labels, 3, "(B, N+1, L)", last=self.label_dim)
+        check_dims("objects", objects, 4, "(B, N, K, D)", last=self.dims)
+        check_bool_mask("object_mask", object_mask, 2, "(B, N)")
+        check_long("sides", sides, 2, "(B, S)")
+        B, N = object_mask.shape
+        check_same("B, N+1", features=features.shape[:2], labels=labels.shape[:2], object_mask=(B, N + 1))
+        check_same("B, N", objects=objects.shape[:2], object_mask=object_mask.shape)
+        if objects.shape[2] != self.markers:
+            raise ValueError(f"objects: expected K = {self.markers} markers, got {tuple(objects.shape)}")
+        if sides.shape[0] != B:
+            raise ValueError(f"sides: expected B = {B} rows, got {tuple(sides.shape)}")
+        if base_pose is not None and base_pose.shape != (B, self.num_joints, self.dims):
+            raise ValueError(
+                f"base_pose: expected ({B}, {self.num_joints}, {self.dims}), got {tuple(base_pose.shape)}"
+            )
+        if contact_override is not None and contact_override.shape != sides.shape:
+            raise ValueError(
+                f"contact_override: expected shape {tuple(sides.shape)} like sides, got {tuple(contact_override.shape)}"
+            )
