@@ -1,14 +1,38 @@
 """omm-pem: the Object Motion Module and the Pose Ensemble Module as plug-in components."""
 
 from .bps import BasisPointSet
+from .data.batch import Batch, validate_batch
+from .grabnet import GrabNetRefiner
+from .graph_gru import GraphGRU, complete_graph_edge_index, edge_messages
+from .losses import ForecastLoss
 from .evaluate import Results, load_results, render_results_markdown, write_results
 from .masking import UnimanualObservation, frozen_frame, mask_unimanual
 from .metrics import MetricAccumulator
+from .model import BimanualForecaster, ForecasterConfig, ForecastOutput, StageOutput
+from .omm import ObjectMotionModule, OMMOutput, omm_gate
+from .pem import ContactClassifier, PEMOutput, PoseEnsembleModule
 from .skeleton import LEFT, RIGHT, Skeleton
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ObjectMotionModule",
+    "OMMOutput",
+    "omm_gate",
+    "PoseEnsembleModule",
+    "PEMOutput",
+    "ContactClassifier",
+    "GrabNetRefiner",
+    "GraphGRU",
+    "complete_graph_edge_index",
+    "edge_messages",
+    "BimanualForecaster",
+    "ForecasterConfig",
+    "ForecastOutput",
+    "StageOutput",
+    "ForecastLoss",
+    "Batch",
+    "validate_batch",
     "BasisPointSet",
     "LEFT",
     "RIGHT",

@@ -1,5 +1,7 @@
 """The reference two-stage forecaster: reconstruction, then forecasting."""
 
+from .config import ForecasterConfig
+from .forecaster import BimanualForecaster
 from .output import ForecastOutput, StageOutput
 
-__all__ = ["ForecastOutput", "StageOutput"]
+__all__ = ["BimanualForecaster", "ForecasterConfig", "ForecastOutput", "StageOutput"]
