@@ -92,6 +92,23 @@ def test_windows_never_cross_the_end_and_stride_is_exact(frames, observed, futur
 
 
 @FAST
+@given(duration=st.floats(3.0, 9.0), raw_rate=st.sampled_from([25.0, 100.0, 120.0]),
+       seed=st.integers(0, 100))  # fmt: skip
+def test_dataset_windows_stay_inside_their_recordings(duration, raw_rate, seed):
+    seq = make_sequence(duration=duration, raw_rate=raw_rate, irregular=True, seed=seed)
+    ds = WindowDataset([seq], WindowConfig(side="left", **NO_BPS), train=False)
+    frames = resample(seq).num_frames
+    starts = ds.windows[:, 1]
+    assert (ds.windows[:, 0] == 0).all() and ds.skipped == 0
+    assert starts[0] == 0 and (np.diff(starts) == 2).all()
+    assert starts[-1] + 30 <= frames < starts[-1] + 32  # no window crosses the end, none is lost
+    last_time = seq.times[0] + (starts[-1] + 29) / 10.0
+    assert last_time <= seq.times[-1] + 1e-6
+    for index in (0, len(ds) - 1):
+        assert ds[index]["meta"]["start"] == pytest.approx(starts[index] * 0.1, abs=1e-12)
+
+
+@FAST
 @given(seed=st.integers(0, 10_000), scale=st.sampled_from([0.1, 1.0, 0.001]))
 def test_centring_then_uncentring_is_the_identity(seed, scale):
     rng = np.random.default_rng(seed)
