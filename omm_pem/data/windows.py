@@ -89,16 +89,20 @@ class WindowConfig:
     def __post_init__(self) -> None:
         self.classes = tuple(self.classes)
         checks = {
-            "observed": self.observed >= 1, "future": self.future >= 1, "rate": self.rate > 0,
-            "stride_s": self.stride_s > 0, "scale": self.scale > 0,
-            "max_distractors": self.max_distractors >= 0, "noise_scale": self.noise_scale >= 0,
-            "noise_probability": 0 <= self.noise_probability <= 1,
-            "motion_threshold_mm": self.motion_threshold_mm >= 0, "num_slots": self.num_slots >= 1,
-            "bps_points": self.bps_points >= 0, "classes": len(self.classes) >= 2,
+            "observed": (self.observed >= 1, ">= 1"), "future": (self.future >= 1, ">= 1"),
+            "rate": (self.rate > 0, "> 0"), "stride_s": (self.stride_s > 0, "> 0"),
+            "scale": (self.scale > 0, "> 0"), "max_distractors": (self.max_distractors >= 0, ">= 0"),
+            "noise_scale": (self.noise_scale >= 0, ">= 0"),
+            "noise_probability": (0 <= self.noise_probability <= 1, "in [0, 1]"),
+            "motion_threshold_mm": (self.motion_threshold_mm >= 0, ">= 0"),
+            "num_slots": (self.num_slots >= 1, ">= 1"), "bps_points": (self.bps_points >= 0, ">= 0"),
+            "classes": (len(self.classes) >= 2, "padding and at least one class"),
         }  # fmt: skip
-        for name, ok in checks.items():
+        for name, (ok, expected) in checks.items():
             if not ok:
-                raise ValueError(f"WindowConfig.{name}: invalid value {getattr(self, name)!r}")
+                raise ValueError(
+                    f"WindowConfig.{name}: expected {expected}, got {getattr(self, name)!r}"
+                )
         if abs(self.stride_s * self.rate - self.stride_steps) > 1e-9:
             raise ValueError(
                 f"WindowConfig.stride_s: expected a whole number of frames at rate {self.rate}, "
