@@ -366,6 +366,6 @@ def extract_window(
             "side": ("left", "right")[side],
             "object_names": names,
             "distractor_source": None if distractors is None else distractors.source,
-            "table": prepared.table[start:stop],
+            "table": prepared.table[start:stop].copy(),
         },
     }
