@@ -132,6 +132,8 @@ def test_estimate_contact_only_outside_idle_approach_retreat():
     np.testing.assert_array_equal(contact, [[-1, 1], [-1, 1], [-1, 1], [-1, 1], [0, -1]])
     hands[0, 1] = np.nan  # unknown hand box: no contact
     assert estimate_contact(hands, objects, actions)[0, 1] == -1
+    with pytest.raises(ValueError, match="expected shapes"):
+        estimate_contact(hands[:, :1], objects, actions)
 
 
 def test_majority_contact_window_rule():
@@ -247,6 +249,15 @@ def test_dataset_splits_and_filters(tree):
         load_dataset(root, takes=[5])
     with pytest.raises(ValueError, match="split"):
         load_dataset(root, split="test")
+
+
+def test_recording_without_objects_and_a_stray_file(copy):
+    for path in (copy / "bimacs_derived_data" / A / "3d_objects").glob("*.json"):
+        hands = [o for o in json.loads(path.read_text()) if "Hand" in o["instance_name"]]
+        path.write_text(json.dumps(hands))
+    (copy / "bimacs_derived_data" / "subject_1" / "task_3_k_pouring" / "take_0.zip").write_text("")
+    seq = load_dataset(copy).sequences[0]
+    assert seq.name == A and seq.objects.shape == (T, 0, 1, 2) and (seq.contact == -1).all()
 
 
 def test_folder_with_no_recordings(tmp_path):

@@ -90,6 +90,11 @@ def estimate_contact(hands: np.ndarray, objects: np.ndarray, actions: np.ndarray
         hand box or no object).
     """
     T, N = objects.shape[0], objects.shape[1]
+    if hands.shape != (T, 2, 3) or objects.shape != (T, N, 3) or actions.shape != (T, 2):
+        raise ValueError(
+            f"hands, objects, actions: expected shapes ({T}, 2, 3), (T, N, 3), ({T}, 2), got "
+            f"{hands.shape}, {objects.shape}, {actions.shape}"
+        )
     contact = np.full((T, 2), -1, dtype=np.int64)
     if N == 0:
         return contact
@@ -209,7 +214,7 @@ def load_recording(
         human, confidence = _lift_body(xy, confidence, rgb / "depth", chunk, camera.angle,
                                        depth_window)  # fmt: skip
     else:
-        human = np.where(confidence[..., None] > 0, xy, 0.0)
+        human = xy  # the reader already zeroes keypoints that were not found
         try:
             objects, centre = project(objects, camera.angle), project(centre, camera.angle)
         except ValueError:
@@ -295,6 +300,8 @@ def load_dataset(
     root = Path(root)
     found = []
     for folder in sorted((root / DERIVED).glob("subject_*/task_*/take_*")):
+        if not folder.is_dir():
+            continue
         try:
             found.append(RecordingId.parse(folder.relative_to(root / DERIVED).as_posix()))
         except ValueError as exc:
