@@ -221,6 +221,16 @@ def test_second_recording_rate_chunks_and_camera(tree):
     assert error.max() < 1.0
 
 
+def test_recording_ids_in_every_accepted_form(tree):
+    expected = RecordingId(1, "task_3_k_pouring", 0)
+    full = tree[0] / "bimacs_derived_data" / A
+    assert RecordingId.parse(A) == RecordingId.parse((1, 3, 0)) == RecordingId.parse(full) == expected
+    assert expected.relpath == A and expected.task_number == 3
+    for bad in (f"{A}.zip", "subject_7/task_3_k_pouring/take_0", (1, 10, 0)):
+        with pytest.raises(ValueError):
+            RecordingId.parse(bad)
+
+
 def test_hand_pose_in_numeric_order(tree):
     keypoints, confidence = load_hand_pose(tree[0], A)
     assert keypoints.shape == (T, 2, 21, 2) and (confidence == 0.7).all()  # the better candidate

@@ -68,7 +68,7 @@ class RecordingId:
 
     @classmethod
     def parse(cls, value: RecordingId | str | tuple) -> RecordingId:
-        """From a RecordingId, ``(subject, task, take)`` or ``"subject_1/task_1_k_cooking/take_0"``.
+        """From a RecordingId, ``(subject, task, take)`` or a path ending in ``subject_1/<task>/take_0``.
 
         Raises:
             ValueError: naming the value and the accepted forms.
@@ -77,7 +77,8 @@ class RecordingId:
             return value
         if isinstance(value, tuple) and len(value) == 3:
             return cls(int(value[0]), value[1], int(value[2]))
-        match = re.fullmatch(r"subject_(\d+)/(task_\d+\w*)/take_(\d+)", str(value).strip("/"))
+        text = Path(value).as_posix() if isinstance(value, os.PathLike) else str(value)
+        match = re.search(r"(?:^|/)subject_(\d+)/(task_\d+\w*)/take_(\d+)/?$", text)
         if match is None:
             raise ValueError(
                 f"recording: expected 'subject_<s>/<task>/take_<k>' or (s, t, k), got {value!r}"
