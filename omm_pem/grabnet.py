@@ -30,11 +30,14 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
 
     Padded objects and rows excluded from the loss must not enter the statistics
     (``grabnet_bps.md`` §4.4); weighting instead of indexing avoids a device synchronisation.
+    A batch of one row normalises to the bias and leaves the running statistics alone.
     """
 
     def forward(self, x: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
-        if row_weight is None or not self.training:
+        if not self.training:
             return super().forward(x)
+        if row_weight is None:  # all rows; unlike nn.BatchNorm1d a single row is allowed
+            row_weight = x.new_ones(x.shape[0])
         w = row_weight.to(x.dtype)[:, None]  # (R, 1)
         n = w.sum()
         safe_n = n.clamp_min(1.0)

@@ -217,10 +217,10 @@ class ObjectMotionModule(nn.Module):
         check_bool_mask("object_mask", object_mask, 2, "(B, N)")
         check_same(
             "B, N",
+            object_mask=object_mask.shape,
             features=features.shape[:2],
             labels=labels.shape[:2],
             previous=previous.shape[:2],
-            object_mask=object_mask.shape,
         )
         if proposal is not None and proposal.shape != previous.shape:
             raise ValueError(

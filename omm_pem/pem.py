@@ -328,8 +328,8 @@ class PoseEnsembleModule(nn.Module):
         check_bool_mask("object_mask", object_mask, 2, "(B, N)")
         check_long("sides", sides, 2, "(B, S)")
         B, N = object_mask.shape
-        check_same("B, N+1", features=features.shape[:2], labels=labels.shape[:2], object_mask=(B, N + 1))
-        check_same("B, N", objects=objects.shape[:2], object_mask=object_mask.shape)
+        check_same("B, N+1", object_mask=(B, N + 1), features=features.shape[:2], labels=labels.shape[:2])
+        check_same("B, N", object_mask=object_mask.shape, objects=objects.shape[:2])
         if objects.shape[2] != self.markers:
             raise ValueError(f"objects: expected K = {self.markers} markers, got {tuple(objects.shape)}")
         if sides.shape[0] != B:

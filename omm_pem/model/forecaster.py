@@ -160,8 +160,18 @@ class BimanualForecaster(nn.Module):
         fingers: torch.Tensor | None,
         objects: torch.Tensor,
         ground_truth_labels: bool = False,
+        teacher_forcing: bool | None = None,
+        batched: bool = True,
     ) -> StageOutput:
-        """Stage 2: encode the bimanual past (B, T1, ...) and roll out T2 steps (eqs. 9–17)."""
+        """Stage 2: encode the bimanual past (B, T1, ...) and roll out T2 steps (eqs. 9–17).
+
+        Args:
+            teacher_forcing (bool | None): feed the true previous frame (and let Φ see the true
+                objects) instead of the predictions; defaults to ``training and
+                config.teacher_forcing``.
+            batched (bool): with teacher forcing, decode all steps in one call (True) or step by
+                step (False, the reference the batched path is tested against).
+        """
         B, T1, T2 = batch.batch_size, batch.observed_steps, batch.future_steps
         labels, entity_labels, mask = self._labels(batch)
         node_mask = self._node_mask(mask)
@@ -169,7 +179,9 @@ class BimanualForecaster(nn.Module):
         fut_h, fut_f, fut_x = batch.future("human"), batch.future("fingers"), batch.future("objects")
         motion = batch.future("motion") if ground_truth_labels else None
         contact = batch.future("contact") if ground_truth_labels else None
-        if self.training and self.config.teacher_forcing:
+        if teacher_forcing is None:
+            teacher_forcing = self.training and self.config.teacher_forcing
+        if teacher_forcing and batched:
             cat = lambda a, b: None if a is None else torch.cat([a, b[:, :-1]], dim=1)  # noqa: E731
             v = self.fc_encoder(cat(human, fut_h), cat(fingers, fut_f), cat(objects, fut_x), labels)
             g, _ = self.fc_gru.encode(v, node_mask)  # (B, T1 + T2 - 1, N+1, H)
@@ -188,12 +200,15 @@ class BimanualForecaster(nn.Module):
         for k in range(T2):
             out = self.fc_heads(
                 h, labels, entity_labels, mask, sides, prev_x, previous_pose=prev_h,
-                previous_fingers=prev_f, refiner_objects=fut_x[:, k] if self.training else None,
+                previous_fingers=prev_f, refiner_objects=fut_x[:, k] if teacher_forcing or self.training else None,
                 bps=batch.bps, alpha_override=None if motion is None else motion[:, k],
                 contact_override=None if contact is None else contact[:, k],
             )  # fmt: skip
             steps.append(out)
-            prev_h, prev_f, prev_x = out.human, out.fingers, out.objects
+            if teacher_forcing:
+                prev_h, prev_f, prev_x = fut_h[:, k], None if fut_f is None else fut_f[:, k], fut_x[:, k]
+            else:
+                prev_h, prev_f, prev_x = out.human, out.fingers, out.objects
             if k + 1 < T2:
                 step_f = None if prev_f is None else prev_f[:, None]
                 v = self.fc_encoder(prev_h[:, None], step_f, prev_x[:, None], labels)

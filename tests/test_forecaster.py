@@ -1,0 +1,144 @@
+"""The reference two-stage model: size, switches, teacher forcing, exact stillness, overfitting."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from omm_pem import BimanualForecaster, ForecasterConfig, ForecastLoss, Skeleton
+from omm_pem.data.random_batch import random_batch
+
+TINY = dict(num_objects=4, bps_size=8, observed=3, future=4, node_dim=16, hidden=16, head_hidden=16,
+            refiner_hidden=16, refiner_width=16)
+
+
+def tiny(**kw):
+    return ForecasterConfig(**{**TINY, **kw})
+
+
+def tiny_batch(cfg, B=3, seed=0):
+    return random_batch(B, num_objects=cfg.num_objects, bps_size=cfg.bps_size, observed=cfg.observed,
+                        future=cfg.future, fingers=cfg.fingers, seed=seed)
+
+
+def test_parameter_count_at_kit_mocap_sizes():
+    model = BimanualForecaster(ForecasterConfig())
+    count = model.num_parameters()
+    print(f"reference model at KIT MoCap sizes: {count:,} parameters")
+    assert abs(count - 3.0e6) / 3.0e6 <= 0.10
+
+
+def test_output_shapes_and_sides():
+    cfg = tiny()
+    batch = tiny_batch(cfg)
+    out = BimanualForecaster(cfg).eval()(batch)
+    rec, fc = out.reconstruction, out.forecast
+    assert rec.human.shape == (3, 3, 53, 3) and rec.objects.shape == (3, 3, 4, 4, 3)
+    assert fc.human.shape == (3, 4, 53, 3) and fc.fingers.shape == (3, 4, 2, 19)
+    assert torch.equal(rec.sides[:, 0], batch.side) and fc.sides.tolist() == [[0, 1]] * 3
+    assert rec.beta.shape == (3, 3, 1, 5) and fc.beta.shape == (3, 4, 2, 5)
+
+
+def test_reconstruction_keeps_the_observed_joints_outside_the_masked_arm():
+    cfg = tiny()
+    batch = tiny_batch(cfg)
+    rec = BimanualForecaster(cfg).eval()(batch).reconstruction
+    arms = Skeleton.kit_mmm().arm_index
+    for b in range(3):
+        keep = torch.ones(53, dtype=torch.bool)
+        keep[arms[batch.side[b]]] = False
+        assert torch.equal(rec.human[b][:, keep], batch.observed_human[b][:, keep])
+
+
+def test_teacher_forced_batched_decoding_equals_stepping():
+    cfg = tiny()
+    model = BimanualForecaster(cfg).eval()
+    batch = tiny_batch(cfg)
+    h, f, x = batch.past("human"), batch.past("fingers"), batch.past("objects")
+    fast = model.forecast(batch, h, f, x, teacher_forcing=True, batched=True)
+    slow = model.forecast(batch, h, f, x, teacher_forcing=True, batched=False)
+    for name in ("human", "objects", "alpha", "beta"):
+        torch.testing.assert_close(getattr(fast, name), getattr(slow, name), rtol=1e-4, atol=1e-4)
+
+
+def test_eval_rollout_keeps_gated_objects_bitwise_still():
+    cfg = tiny(future=20)
+    model = BimanualForecaster(cfg).eval()
+    batch = tiny_batch(cfg, B=4, seed=3)
+    with torch.no_grad():
+        model.fc_heads.omm.classifier[-1].bias.fill_(-0.5)
+        out = model(batch, past="ground_truth")
+    fc = out.forecast
+    still = (fc.alpha == 0).all(1) & batch.object_mask  # (B, N): gated at every step
+    assert still.any()
+    start = batch.past("objects")[:, -1]
+    assert torch.equal(fc.objects[still.unsqueeze(1).expand(-1, 20, -1)],
+                       start.unsqueeze(1).expand(-1, 20, -1, -1, -1)[still.unsqueeze(1).expand(-1, 20, -1)])
+
+
+def test_ground_truth_labels_drive_the_modules():
+    cfg = tiny()
+    batch = tiny_batch(cfg)
+    out = BimanualForecaster(cfg).eval()(batch, ground_truth_labels=True)
+    real = batch.object_mask[:, None].expand_as(out.forecast.alpha)
+    assert torch.equal(out.forecast.alpha[real], batch.future("motion").float()[real])
+    assert torch.equal(out.forecast.contact_prediction(), batch.future("contact"))
+    masked = torch.gather(batch.past("contact"), 2, batch.side.view(-1, 1, 1).expand(-1, cfg.observed, 1))
+    assert torch.equal(out.reconstruction.contact_prediction(), masked)
+    still = ~batch.future("motion") & real
+    start = batch.past("objects")[:, -1:].expand_as(out.forecast.objects)
+    assert torch.equal(out.forecast.objects[still], start[still])
+
+
+def test_ground_truth_past_is_what_the_forecast_reads():
+    cfg = tiny()
+    model = BimanualForecaster(cfg).eval()
+    batch = tiny_batch(cfg)
+    gt = model(batch, past="ground_truth").forecast
+    direct = model.forecast(batch, batch.past("human"), batch.past("fingers"), batch.past("objects"))
+    assert torch.equal(gt.human, direct.human)
+    own = model(batch).forecast
+    assert not torch.equal(own.human, gt.human)
+
+
+def test_ablation_and_bimanual_input_switches():
+    cfg = tiny(use_modules=False)
+    out = BimanualForecaster(cfg).eval()(tiny_batch(cfg))
+    assert out.forecast.alpha is None and out.forecast.beta is None
+    assert BimanualForecaster(cfg).num_parameters() < BimanualForecaster(tiny()).num_parameters()
+    bim = BimanualForecaster(tiny(bimanual_input=True)).eval()
+    out = bim(tiny_batch(tiny()))
+    assert out.reconstruction is None and out.forecast.human.shape[1] == 4
+
+
+@pytest.mark.parametrize("use_modules", [True, False])
+def test_training_on_a_fixed_tiny_batch_drives_the_loss_down(use_modules):
+    torch.manual_seed(0)
+    cfg = tiny(use_modules=use_modules)
+    model, loss_fn = BimanualForecaster(cfg).train(), ForecastLoss(Skeleton.kit_mmm().arm_index)
+    batch = tiny_batch(cfg, B=4, seed=1)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(200):
+        loss = loss_fn(model(batch), batch)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    print(f"use_modules={use_modules}: loss {losses[0]:.3f} -> {losses[-1]:.4f}")
+    assert losses[-1] < 0.1 * losses[0]
+
+
+def test_config_round_trip_and_mismatched_batch():
+    cfg = tiny()
+    assert ForecasterConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown keys"):
+        ForecasterConfig.from_dict({**cfg.to_dict(), "hiden": 3})
+    model = BimanualForecaster(cfg)
+    bad = tiny_batch(dataclasses.replace(cfg, num_objects=5))
+    with pytest.raises(ValueError, match="num_objects is 5"):
+        model(bad)
+    with pytest.raises(ValueError, match="past"):
+        model(tiny_batch(cfg), past="future")

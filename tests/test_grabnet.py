@@ -1,0 +1,99 @@
+"""The refiner Φ: object-centric, translation-equivariant, batch statistics over valid rows only."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from omm_pem import GrabNetRefiner, Skeleton
+from omm_pem.grabnet import MaskedBatchNorm1d
+
+SKEL = Skeleton.kit_mmm()
+
+
+def make_phi(centre="xyz", seed=0, **kw):
+    torch.manual_seed(seed)
+    return GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=8, fingers=19, hidden=16, width=16, centre=centre, **kw)
+
+
+def inputs(R=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(R, 53, 3, generator=g) * 30, torch.randn(R, 4, 3, generator=g) * 10 + 40,
+            torch.rand(R, 8, generator=g), torch.randint(2, (R,), generator=g))
+
+
+@given(st.lists(st.floats(-500, 500), min_size=3, max_size=3), st.booleans(), st.integers(0, 100))
+def test_translation_moves_the_refined_arm_by_the_same_vector(shift, training, seed):
+    phi = make_phi().train(training)
+    context, markers, bps, side = inputs(seed=seed)
+    v = torch.tensor(shift)
+    a = phi(context, markers, bps, side)
+    b = phi(context + v, markers + v, bps, side)
+    A = SKEL.num_arm_joints
+    moved = (a[:, : A * 3].view(-1, A, 3) + v).flatten(1)
+    torch.testing.assert_close(b[:, : A * 3], moved, rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(b[:, A * 3 :], a[:, A * 3 :], rtol=1e-5, atol=1e-4)
+
+
+def test_horizontal_centring_is_equivariant_to_horizontal_shifts_only():
+    phi = make_phi("horizontal").eval()
+    context, markers, bps, side = inputs()
+    a = phi(context, markers, bps, side)
+    v = torch.tensor([30.0, -12.0, 0.0])
+    b = phi(context + v, markers + v, bps, side)
+    torch.testing.assert_close(b[:, :27].view(-1, 9, 3), a[:, :27].view(-1, 9, 3) + v, rtol=1e-5, atol=1e-3)
+    up = torch.tensor([0.0, 0.0, 50.0])
+    c = phi(context + up, markers + up, bps, side)
+    assert not torch.allclose(c[:, :27].view(-1, 9, 3), a[:, :27].view(-1, 9, 3) + up, atol=1e-2)
+
+
+def test_arm_joints_of_the_context_are_ignored():
+    phi = make_phi().eval()
+    context, markers, bps, side = inputs()
+    noisy = context.clone()
+    noisy[:, SKEL.arm_index.flatten()] = 1e6
+    assert torch.equal(phi(context, markers, bps, side), phi(noisy, markers, bps, side))
+
+
+def test_masked_batch_norm_uses_valid_rows_only():
+    torch.manual_seed(0)
+    bn, ref = MaskedBatchNorm1d(5), torch.nn.BatchNorm1d(5)
+    x = torch.randn(10, 5)
+    valid = torch.tensor([1, 1, 0, 1, 0, 1, 1, 0, 1, 1], dtype=torch.bool)
+    out = bn(x, valid)
+    torch.testing.assert_close(out[valid], ref(x[valid]))
+    torch.testing.assert_close(bn.running_mean, ref.running_mean)
+    torch.testing.assert_close(bn.running_var, ref.running_var)
+    garbage = x.clone()
+    garbage[~valid] = 1e4
+    torch.testing.assert_close(MaskedBatchNorm1d(5)(garbage, valid)[valid], out[valid])
+
+
+def test_output_size_and_bps_switch():
+    assert make_phi().out_features == 9 * 3 + 19
+    phi = GrabNetRefiner(15, 3, 1, Skeleton.bimacs(dims=3).arm_index, bps_size=0, hidden=8, width=8).eval()
+    out = phi(torch.randn(3, 15, 3), torch.randn(3, 1, 3), None, torch.tensor([0, 1, 1]))
+    assert out.shape == (3, 2 * 3)
+
+
+def test_parameter_count_matches_the_reference_table():
+    phi = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=512, fingers=19, hidden=128, width=256)
+    count = sum(p.numel() for p in phi.parameters())
+    assert abs(count - 0.706e6) / 0.706e6 < 0.01, count  # grabnet_bps.md §4.8: 0.706 M
+
+
+def test_bad_input_names_the_argument():
+    phi = make_phi()
+    context, markers, bps, side = inputs()
+    with pytest.raises(ValueError, match="context: expected"):
+        phi(context[:, :50], markers, bps, side)
+    with pytest.raises(ValueError, match="markers: expected"):
+        phi(context, markers[:, :3], bps, side)
+    with pytest.raises(ValueError, match="bps: expected"):
+        phi(context, markers, None, side)
+    with pytest.raises(ValueError, match="side: expected a long"):
+        phi(context, markers, bps, side.float())
+    with pytest.raises(ValueError, match="centre"):
+        make_phi("polar")

@@ -1,0 +1,105 @@
+"""The graph GRU: dense message passing equals PyG's EdgeConv; whole-window encoding equals stepping."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from omm_pem import GraphGRU, complete_graph_edge_index
+
+
+@st.composite
+def graphs(draw):
+    B, T, E = draw(st.integers(1, 3)), draw(st.integers(1, 4)), draw(st.integers(1, 6))
+    g = torch.Generator().manual_seed(draw(st.integers(0, 2**16)))
+    mask = torch.rand(B, E, generator=g) < 0.7
+    mask[:, -1] = True  # the human node is always real
+    return torch.randn(B, T, E, 5, generator=g), mask
+
+
+def pair(seed=0):
+    torch.manual_seed(seed)
+    dense = GraphGRU(5, 7, message="dense")
+    pyg = GraphGRU(5, 7, message="pyg")
+    pyg.load_state_dict(dense.state_dict())
+    return dense, pyg
+
+
+@given(graphs())
+def test_dense_messages_equal_pyg_edgeconv(data):
+    v, mask = data
+    dense, pyg = pair()
+    assert torch.equal(dense.messages(v, mask), pyg.messages(v, mask))
+    a, ha = dense.encode(v, mask)
+    b, hb = pyg.encode(v, mask)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    torch.testing.assert_close(ha, hb, rtol=0, atol=0)
+
+
+@given(graphs())
+def test_whole_window_encoding_equals_stepping(data):
+    v, mask = data
+    gru, _ = pair()
+    out, last = gru.encode(v, mask)
+    h = gru.initial_state(gru.messages(v[:, 0], mask))
+    steps = []
+    for t in range(v.shape[1]):
+        h = gru.step(v[:, t], mask, h)
+        steps.append(h)
+    torch.testing.assert_close(torch.stack(steps, 1), out, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(h, last, rtol=1e-5, atol=1e-6)
+
+
+@given(graphs(), st.randoms(use_true_random=False))
+def test_permuting_object_slots_permutes_the_output(data, rnd):
+    v, mask = data
+    gru, _ = pair()
+    E = v.shape[2]
+    objects = list(range(E - 1))
+    rnd.shuffle(objects)
+    perm = torch.tensor(objects + [E - 1])
+    out, _ = gru.encode(v, mask)
+    out_p, _ = gru.encode(v[:, :, perm], mask[:, perm])
+    torch.testing.assert_close(out_p, out[:, :, perm], rtol=1e-5, atol=1e-6)
+
+
+@given(graphs())
+def test_padded_slots_change_nothing_real(data):
+    v, mask = data
+    gru, _ = pair()
+    out, _ = gru.encode(v, mask)
+    poisoned = torch.where(mask[:, None, :, None], v, torch.full_like(v, 1e6))
+    out_p, _ = gru.encode(poisoned, mask)
+    assert torch.equal(out_p, out)
+    assert torch.equal(out[~mask[:, None].expand_as(out[..., 0])], torch.zeros_like(out[~mask[:, None].expand_as(out[..., 0])]))
+
+
+@given(st.lists(st.lists(st.booleans(), min_size=4, max_size=4), min_size=1, max_size=4))
+def test_edge_index_is_b_disjoint_complete_graphs(rows):
+    mask = torch.tensor(rows)
+    B, E = mask.shape
+    src, dst = complete_graph_edge_index(mask)
+    n = mask.sum(1)
+    assert src.numel() == int((n * (n - 1)).sum())
+    assert not (src == dst).any()
+    assert torch.equal(src // E, dst // E)  # never across graphs
+    flat = mask.flatten()
+    assert flat[src].all() and flat[dst].all()
+    pairs = set(zip(src.tolist(), dst.tolist(), strict=True))
+    for b in range(B):
+        real = [b * E + j for j in range(E) if mask[b, j]]
+        assert all((i, j) in pairs for i in real for j in real if i != j)
+
+
+def test_bad_input_names_the_argument():
+    gru = GraphGRU(5, 7)
+    with pytest.raises(ValueError, match="v: expected shape"):
+        gru.encode(torch.randn(2, 3, 5), torch.ones(2, 3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="node_mask: expected a bool"):
+        gru.encode(torch.randn(2, 3, 4, 5), torch.ones(2, 4))
+    with pytest.raises(ValueError, match="node_mask: expected shape"):
+        gru.encode(torch.randn(2, 3, 4, 5), torch.ones(2, 5, dtype=torch.bool))
+    with pytest.raises(ValueError, match="message"):
+        GraphGRU(5, 7, message="sparse")

@@ -1,0 +1,168 @@
+"""The Pose Ensemble Module: contact selection, refinement and the arm replacement of eqs. 8, 16, 17."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from omm_pem import PoseEnsembleModule, Skeleton
+
+SKEL = Skeleton.kit_mmm()
+J, D, K, FEAT, LAB, FINGERS, P = SKEL.num_joints, 3, 4, 12, 5, 19, 16
+
+
+def make_pem(seed=0, **kw):
+    torch.manual_seed(seed)
+    return PoseEnsembleModule(FEAT, LAB, J, D, K, SKEL.arm_index, fingers=FINGERS, bps_size=P,
+                              refiner_hidden=16, refiner_width=16, classifier_hidden=16,
+                              decoder_hidden=16, **kw)
+
+
+@st.composite
+def pem_inputs(draw):
+    B = draw(st.integers(1, 3))
+    N = draw(st.integers(1, 4))
+    S = draw(st.sampled_from([1, 2]))
+    g = torch.Generator().manual_seed(draw(st.integers(0, 2**16)))
+    mask = torch.rand(B, N, generator=g) < 0.7
+    mask[:, 0] = True
+    sides = torch.tensor([[0, 1]]).expand(B, 2) if S == 2 else torch.randint(2, (B, 1), generator=g)
+    return dict(
+        features=torch.randn(B, N + 1, FEAT, generator=g),
+        labels=torch.randn(B, N + 1, LAB, generator=g),
+        objects=torch.randn(B, N, K, D, generator=g) * 20,
+        object_mask=mask,
+        sides=sides.contiguous(),
+        bps=torch.rand(B, N, P, generator=g),
+    )
+
+
+@given(pem_inputs(), st.booleans())
+def test_beta_is_one_hot_and_padded_objects_never_selected(args, training):
+    pem = make_pem().train(training)
+    out = pem(**args)
+    B, S, E = out.beta.shape
+    hard = torch.nn.functional.one_hot(out.beta.argmax(-1), E).float()
+    torch.testing.assert_close(out.beta.detach(), hard, rtol=0, atol=1e-6)
+    pad = torch.cat([~args["object_mask"], torch.zeros(B, 1, dtype=torch.bool)], 1)
+    assert not (hard.bool() & pad[:, None]).any()
+    assert torch.isinf(out.contact_logits[pad[:, None].expand(B, S, E)]).all()
+
+
+@given(pem_inputs())
+def test_eval_is_deterministic_and_joints_outside_arms_equal_base(args):
+    pem = make_pem().eval()
+    a, b = pem(**args), pem(**args)
+    assert torch.equal(a.pose, b.pose) and torch.equal(a.beta, b.beta)
+    refined = torch.zeros(J, dtype=torch.bool)
+    for s in args["sides"].unique():
+        refined[SKEL.arm_index[s]] = True
+    for training in (False, True):
+        out = pem.train(training)(**args)
+        keep = torch.ones(args["sides"].shape[0], J, dtype=torch.bool)
+        for i, row in enumerate(args["sides"]):
+            for s in row:
+                keep[i, SKEL.arm_index[s]] = False
+        assert torch.equal(out.pose[keep], out.base_pose[keep])
+
+
+@given(pem_inputs())
+def test_no_contact_gives_psi_and_contact_gives_phi(args):
+    pem = make_pem().eval()
+    B, N = args["object_mask"].shape
+    S = args["sides"].shape[1]
+    none = pem(**args, contact_override=torch.full((B, S), N))
+    assert torch.equal(none.pose, none.base_pose) and torch.equal(none.fingers, none.base_fingers)
+    obj = torch.zeros(B, S, dtype=torch.long)  # slot 0 is always real
+    out = pem(**args, contact_override=obj)
+    side = args["sides"][:, -1]
+    phi = pem.refiner(out.base_pose, args["objects"][:, 0], args["bps"][:, 0], side)
+    A = SKEL.num_arm_joints
+    arm = torch.stack([out.pose[i, SKEL.arm_index[s]] for i, s in enumerate(side)])
+    torch.testing.assert_close(arm.flatten(1), phi[:, : A * D], rtol=1e-6, atol=1e-5)
+    fingers = out.fingers[torch.arange(B), side]
+    torch.testing.assert_close(fingers, phi[:, A * D :], rtol=1e-6, atol=1e-5)
+
+
+def test_sides_are_applied_in_order():
+    pem = make_pem().eval()
+    torch.manual_seed(5)
+    B, N = 2, 3
+    kw = dict(features=torch.randn(B, N + 1, FEAT), labels=torch.randn(B, N + 1, LAB),
+              objects=torch.randn(B, N, K, D) * 20, object_mask=torch.ones(B, N, dtype=torch.bool),
+              bps=torch.rand(B, N, P))
+    left_twice = torch.zeros(B, 2, dtype=torch.long)
+    later_wins = pem(**kw, sides=left_twice, contact_override=torch.tensor([[0, 1]] * B))
+    only_second = pem(**kw, sides=left_twice[:, :1], contact_override=torch.tensor([[1]] * B))
+    assert torch.equal(later_wins.pose, only_second.pose)
+    first_kept = pem(**kw, sides=left_twice, contact_override=torch.tensor([[0, N]] * B))
+    only_first = pem(**kw, sides=left_twice[:, :1], contact_override=torch.tensor([[0]] * B))
+    assert torch.equal(first_kept.pose, only_first.pose)
+    both = pem(**kw, sides=torch.tensor([[0, 1]] * B), contact_override=torch.tensor([[0, 1]] * B))
+    for s, obj in ((0, 0), (1, 1)):
+        phi = pem.refiner(both.base_pose, kw["objects"][:, obj], kw["bps"][:, obj], torch.full((B,), s))
+        torch.testing.assert_close(both.pose[:, SKEL.arm_index[s]].flatten(1), phi[:, :27], rtol=1e-6, atol=1e-5)
+
+
+@given(pem_inputs())
+def test_selected_only_equals_refining_every_object(args):
+    pem = make_pem().eval()
+    fast = pem(**args, selected_only=True)
+    full = pem(**args, selected_only=False)
+    assert fast.refined is None and full.refined is not None
+    torch.testing.assert_close(fast.pose, full.pose, rtol=1e-6, atol=1e-5)
+    assert torch.equal(fast.beta, full.beta)
+
+
+def test_padded_objects_never_change_real_outputs():
+    pem = make_pem().eval()
+    torch.manual_seed(2)
+    B, N = 2, 2
+    kw = dict(features=torch.randn(B, N + 1, FEAT), labels=torch.randn(B, N + 1, LAB),
+              objects=torch.randn(B, N, K, D), object_mask=torch.ones(B, N, dtype=torch.bool),
+              bps=torch.rand(B, N, P), sides=torch.tensor([[0, 1]] * B))
+    small = pem(**kw, selected_only=False)
+
+    def pad(t, fill):
+        extra = torch.full((B, 2, *t.shape[2:]), fill, dtype=t.dtype)
+        return torch.cat([t[:, :N], extra, t[:, N:]], 1)
+
+    big = pem(features=pad(kw["features"], 1e3), labels=pad(kw["labels"], 9.0),
+              objects=pad(kw["objects"], 1e4), object_mask=pad(kw["object_mask"], False),
+              bps=pad(kw["bps"], 5.0), sides=kw["sides"], selected_only=False)
+    assert torch.equal(big.pose, small.pose)
+    assert torch.equal(big.beta[..., :N], small.beta[..., :N]) and torch.equal(big.beta[..., -1], small.beta[..., -1])
+    assert torch.equal(big.refined[:, :, N:], torch.zeros_like(big.refined[:, :, N:]))
+
+
+def test_straight_through_gradient_reaches_the_classifier():
+    pem = make_pem(tau=0.5).train()
+    torch.manual_seed(0)
+    B, N = 4, 3
+    out = pem(torch.randn(B, N + 1, FEAT), torch.randn(B, N + 1, LAB), torch.randn(B, N, K, D),
+              torch.ones(B, N, dtype=torch.bool), torch.tensor([[0, 1]] * B), bps=torch.rand(B, N, P))
+    out.pose.square().sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pem.classifier.parameters())
+
+
+def test_bad_input_names_the_argument():
+    pem = make_pem()
+    B, N = 2, 3
+    ok = dict(features=torch.randn(B, N + 1, FEAT), labels=torch.randn(B, N + 1, LAB),
+              objects=torch.randn(B, N, K, D), object_mask=torch.ones(B, N, dtype=torch.bool),
+              sides=torch.tensor([[0]] * B), bps=torch.rand(B, N, P))
+    cases = [
+        (dict(features=torch.randn(B, N, FEAT)), "features: expected B, N\\+1"),
+        (dict(object_mask=torch.ones(B, N)), "object_mask: expected a bool"),
+        (dict(sides=torch.tensor([[0.0]] * B)), "sides: expected a long"),
+        (dict(objects=torch.randn(B + 1, N, K, D)), "objects: expected B, N"),
+        (dict(bps=None), "bps: expected"),
+        (dict(contact_override=torch.zeros(B, 2, dtype=torch.long)), "contact_override"),
+    ]
+    for change, match in cases:
+        with pytest.raises(ValueError, match=match):
+            pem(**{**ok, **change})
+    with pytest.raises(ValueError, match="tau"):
+        make_pem(tau=0.0)
