@@ -56,5 +56,6 @@ def test_import_does_not_pull_heavy_optional_packages(tmp_path):
 
 def test_adapters_subpackage_is_installed(tmp_path):
     # run outside the checkout, so the installed package is imported, as a user would
-    out = subprocess.run([sys.executable, "-c", "import omm_pem.adapters"], capture_output=True, text=True, cwd=tmp_path)
+    cmd = [sys.executable, "-c", "import omm_pem.adapters"]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
     assert out.returncode == 0, out.stderr

@@ -73,7 +73,8 @@ def test_padded_slots_change_nothing_real(data):
     poisoned = torch.where(mask[:, None, :, None], v, torch.full_like(v, 1e6))
     out_p, _ = gru.encode(poisoned, mask)
     assert torch.equal(out_p, out)
-    assert torch.equal(out[~mask[:, None].expand_as(out[..., 0])], torch.zeros_like(out[~mask[:, None].expand_as(out[..., 0])]))
+    padded = out[~mask[:, None].expand_as(out[..., 0])]
+    assert torch.equal(padded, torch.zeros_like(padded))
 
 
 @given(st.lists(st.lists(st.booleans(), min_size=4, max_size=4), min_size=1, max_size=4))
