@@ -21,16 +21,17 @@ How it stays safe and fast:
 
 from __future__ import annotations
 
-import io
 import os
 import pyexpat
 import time
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
 
 import defusedxml
 import defusedxml.ElementTree as DET
 import numpy as np
+
+from .mmm_document import MMMDocument, MMMFormatError, MMMMotion, MMMSegment, MMMSensor
+from .mmm_values import ValueTextError, check_finite, read_markers, read_rows, read_times
 
 __all__ = [
     "MMMFormatError",
@@ -47,95 +48,6 @@ __all__ = [
 #: The sensor types the parser reads; others are skipped.
 SENSOR_TYPES = ("ModelPose", "Kinematic", "MoCapMarker")
 _CHUNK = 1 << 20
-
-
-class MMMFormatError(ValueError):
-    """A file is not a readable MMM 2.0 document; the message names the file and the element.
-
-    Attributes:
-        path (str): the file.
-        element (str | None): where in the document, e.g. ``Motion '1480'/Sensor MoCapMarker``.
-        line (int | None): the line, where the XML parser knows it.
-    """
-
-    def __init__(self, path: str | os.PathLike, message: str, element: str | None = None,
-                 line: int | None = None) -> None:
-        self.path, self.element, self.line = str(path), element, line
-        where = "".join([f" (at {element})" if element else "", f" (line {line})" if line else ""])
-        super().__init__(f"{path}: {message}{where}")
-
-
-@dataclass(frozen=True)
-class MMMSensor:
-    """One ``Sensor``: its measurement times and values.
-
-    Attributes:
-        kind (str): ``ModelPose``, ``Kinematic`` or ``MoCapMarker``.
-        times (np.ndarray): ``Measurement@timestep`` in seconds, (T,).
-        names (tuple[str, ...]): Kinematic joint names (``Configuration/Joint@name``) or marker
-            names (every ``MarkerPosition@name`` seen, in first-seen order); empty for ModelPose.
-        values (np.ndarray): ModelPose (T, 2, 3) as [RootPosition mm, RootRotation rad];
-            Kinematic (T, n) rad; MoCapMarker (T, M, 3) mm, NaN where a measurement lacks a marker.
-    """
-
-    kind: str
-    times: np.ndarray
-    names: tuple[str, ...]
-    values: np.ndarray
-
-
-@dataclass(frozen=True)
-class MMMMotion:
-    """One ``Motion`` (subject, object or table).
-
-    Attributes:
-        name (str): ``Motion@name``.
-        type (str | None): ``Motion@type``.
-        model_path (str | None): ``Model@path``.
-        processor (dict[str, float]): ``ModelProcessorConfig`` children (Height m, Mass kg,
-            HandLength) on the subject; empty elsewhere.
-        sensors (tuple[MMMSensor, ...]): in file order.
-    """
-
-    name: str
-    type: str | None
-    model_path: str | None
-    processor: dict[str, float] = field(default_factory=dict)
-    sensors: tuple[MMMSensor, ...] = ()
-
-    def sensors_of(self, kind: str) -> list[MMMSensor]:
-        """The sensors of one type, in file order."""
-        return [s for s in self.sensors if s.kind == kind]
-
-
-@dataclass(frozen=True)
-class MMMSegment:
-    """One ``Segment`` of a hand: ``start`` ≤ t < ``end`` (s), its label and objects."""
-
-    start: float
-    end: float
-    label: str
-    main: str | None
-    target: str | None
-
-
-@dataclass(frozen=True)
-class MMMDocument:
-    """A parsed MMM file.
-
-    Attributes:
-        path (str): the file.
-        name (str | None), version (str | None): ``MMM@name``, ``MMM@version``.
-        motions (tuple[MMMMotion, ...]): in file order.
-        segmentations (tuple[tuple[MMMSegment, ...], ...] | None): the ``Segmentation`` elements
-            in file order (the first is the left hand, A.7); None when there is no ``Segment``.
-    """
-
-    path: str
-    name: str | None
-    version: str | None
-    motions: tuple[MMMMotion, ...]
-    segmentations: tuple[tuple[MMMSegment, ...], ...] | None
 
 
 def parse_mmm(path: str | os.PathLike) -> MMMDocument:
@@ -207,20 +119,30 @@ class _Sensor:
     def finish(self, path: str) -> MMMSensor | None:
         if self.kind not in SENSOR_TYPES:
             return None
-        times = _times(self.stamps, path, self.where, self.lines)
-        if self.kind == "MoCapMarker":
-            return MMMSensor(self.kind, times, *_markers(self, path))
-        if self.kind == "ModelPose":
-            rows = [_rows(self.leaves[t], 3, path, self.at, t) for t in ("RootPosition", "RootRotation")]
-            values = np.stack(rows, axis=1)  # (T, 2, 3)
-            _require_finite(values.reshape(len(times), -1), path, self.at, "RootPosition/RootRotation")
-            return MMMSensor(self.kind, times, (), values)
-        if not self.joints:
-            raise MMMFormatError(path, "a Kinematic sensor needs Configuration/Joint elements",
-                                 element=self.where)
-        values = _rows(self.leaves["JointPosition"], len(self.joints), path, self.at, "JointPosition")
-        _require_finite(values, path, self.at, "JointPosition")
-        return MMMSensor(self.kind, times, tuple(self.joints), values)
+        try:
+            times = read_times(self.stamps)
+            if self.kind == "MoCapMarker":
+                names, values = read_markers(self.names, self.offsets, self.leaves["MarkerPosition"])
+                return MMMSensor(self.kind, times, names, values)
+            if self.kind == "ModelPose":
+                values = np.stack([read_rows(self.leaves[t], 3, t)
+                                   for t in ("RootPosition", "RootRotation")], axis=1)  # (T, 2, 3)
+                check_finite(values, "RootPosition/RootRotation")
+                return MMMSensor(self.kind, times, (), values)
+            if not self.joints:
+                raise MMMFormatError(path, "a Kinematic sensor needs Configuration/Joint elements",
+                                     element=self.where)
+            values = read_rows(self.leaves["JointPosition"], len(self.joints), "JointPosition")
+            check_finite(values, "JointPosition")
+            return MMMSensor(self.kind, times, tuple(self.joints), values)
+        except ValueTextError as exc:
+            k = exc.index
+            if exc.of != "marker":
+                raise MMMFormatError(path, str(exc), *self.at(k)) from None
+            frame = int(np.searchsorted(self.offsets, k, side="right")) - 1
+            where, line = self.at(frame)
+            raise MMMFormatError(path, str(exc), f"{where}/MarkerPosition {self.names[k]!r}",
+                                 line) from None
 
 
 class _Handler:
@@ -368,102 +290,6 @@ def _segment(seg: dict, path: str, where: str) -> MMMSegment:
     if seg["label"] is None:
         raise MMMFormatError(path, "a Segment has no Annotation", where, line)
     return MMMSegment(start, end, seg["label"], seg.get("main"), seg.get("target"))
-
-
-def _markers(sensor: _Sensor, path: str) -> tuple[tuple[str, ...], np.ndarray]:
-    """MarkerPosition values as (T, M, 3), NaN where a measurement lacks a marker."""
-    names_flat, T = sensor.names, len(sensor.stamps)
-    counts = np.diff(np.r_[sensor.offsets, len(names_flat)]).astype(np.int64)
-    frame_of = np.repeat(np.arange(T), counts)
-    if None in names_flat:
-        raise MMMFormatError(path, "a MarkerPosition has no name attribute",
-                             *sensor.at(int(frame_of[names_flat.index(None)])))
-
-    def at(k: int) -> tuple[str, int | None]:
-        where, line = sensor.at(int(frame_of[k]))
-        return f"{where}/MarkerPosition {names_flat[k]!r}", line
-
-    rows = _rows(sensor.leaves["MarkerPosition"], 3, path, at, "MarkerPosition")
-    if np.isinf(rows).any():
-        raise MMMFormatError(path, "infinite MarkerPosition value",
-                             *at(int(np.argwhere(np.isinf(rows))[0, 0])))
-    M = int(counts[0]) if T else 0
-    if T and (counts == M).all() and names_flat == names_flat[:M] * T \
-            and len(set(names_flat[:M])) == M:
-        return tuple(names_flat[:M]), rows.reshape(T, M, 3)
-    names = tuple(dict.fromkeys(names_flat))  # first-seen order
-    index = {n: k for k, n in enumerate(names)}
-    col = np.fromiter((index[n] for n in names_flat), dtype=np.int64, count=len(names_flat))
-    flat = frame_of * max(len(names), 1) + col
-    if np.unique(flat).size != flat.size:
-        k = int(np.flatnonzero(np.bincount(flat) > 1)[0])
-        raise MMMFormatError(path, f"marker {names[k % len(names)]!r} appears twice in one "
-                             "measurement", *sensor.at(k // len(names)))
-    values = np.full((T, len(names), 3), np.nan)
-    values[frame_of, col] = rows
-    return names, values
-
-
-def _times(stamps: list[str | None], path: str, where: str, lines: list[int]) -> np.ndarray:
-    try:
-        times = np.array(stamps, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        times = np.array([_float_or_nan(s) for s in stamps])
-    bad = ~np.isfinite(times)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise MMMFormatError(path, f"Measurement #{i + 1} has timestep={stamps[i]!r}; expected "
-                             "seconds as a finite number", where, lines[i])
-    steps = np.diff(times)
-    if np.any(steps <= 0):
-        i = int(np.flatnonzero(steps <= 0)[0]) + 1
-        raise MMMFormatError(path, f"timesteps must increase strictly; measurement #{i + 1} has "
-                             f"{stamps[i]} after {stamps[i - 1]}", where, lines[i])
-    return times
-
-
-def _float_or_nan(text: str | None) -> float:
-    try:
-        return float(text)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return float("nan")
-
-
-def _rows(texts: list[str | None], width: int, path: str, at, what: str) -> np.ndarray:
-    """Whitespace-separated numbers, ``width`` per text, as (len(texts), width) float64.
-
-    One bulk ``numpy.loadtxt`` over all texts, which also checks the count per text; the
-    per-text path runs only to name the offending element when that fails.
-    """
-    if not texts:
-        return np.zeros((0, width))
-    if None not in texts:
-        try:
-            rows = np.loadtxt(io.StringIO("\n".join(texts)), dtype=np.float64, comments=None,
-                              ndmin=2)
-            if rows.shape == (len(texts), width):
-                return rows
-        except ValueError:
-            pass
-    for i, text in enumerate(texts):  # slow path: find the culprit
-        tokens = (text or "").split()
-        if text is None or len(tokens) != width:
-            shown = (text or "").strip()
-            shown = shown if len(shown) < 80 else shown[:77] + "..."
-            raise MMMFormatError(path, f"<{what}> holds {len(tokens)} numbers, expected {width}: "
-                                 f"{shown!r}" if text is not None else f"missing <{what}>", *at(i))
-        try:
-            [float(t) for t in tokens]
-        except ValueError:
-            raise MMMFormatError(path, f"<{what}> is not numeric: {text.strip()!r}", *at(i)) from None
-    raise MMMFormatError(path, f"<{what}> values could not be read", *at(0))
-
-
-def _require_finite(values: np.ndarray, path: str, at, what: str) -> None:
-    bad = ~np.isfinite(values)
-    if bad.any():
-        raise MMMFormatError(path, f"<{what}> holds NaN or infinite values",
-                             *at(int(np.argwhere(bad)[0, 0])))
 
 
 def parse_mmm_elementtree(path: str | os.PathLike) -> dict:

@@ -201,7 +201,9 @@ def _subject(seq: Sequence, stamps: list[str], num: str) -> list[str]:
     if "LASI" in names and "RASI" in names:  # heading of forward = left x up
         left = human[:, names.index("LASI")] - human[:, names.index("RASI")]
         rot[:, 2] = np.arctan2(-left[:, 0], left[:, 1])
-    height = seq.meta.get("subject_height")
+    height = seq.meta.get("subject_height")  # metres, as in the file (A.9)
+    if height is None and seq.meta.get("subject_height_mm") is not None:
+        height = float(seq.meta["subject_height_mm"]) / 1000.0
     if height is None:  # head markers sit about 8 cm below the vertex
         head = [names.index(m) for m in ("LFHD", "RFHD", "LBHD", "RBHD") if m in names]
         height = round(float(human[0, head or slice(None), 2].max()) / 1000.0 + 0.08, 3)
