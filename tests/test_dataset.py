@@ -150,3 +150,28 @@ def test_dataset_reports_bad_inputs():
 def test_benchmark_reports_windows_per_second():
     rate = benchmark_windowing(make_dataset_sequences(), WindowConfig(**NO_BPS), n=64, repeats=1)
     assert np.isfinite(rate) and rate > 0
+
+
+def test_synthetic_recordings_make_valid_evaluation_batches():
+    from omm_pem.data.synthetic import generate_sequence
+
+    seqs = [generate_sequence(task, seed=k, subject=0) for k, task in enumerate(("Cut", "Pour"))]
+    config = WindowConfig(side="both", bps_points=16, bps_samples=200)
+    ds = WindowDataset(seqs, config, train=False, seed=0)
+    batch = collate_windows([ds[i] for i in range(len(ds))]).validate()
+    assert batch.bps.shape[-1] == 16 and (batch.side[::2] == 0).all() and (batch.side[1::2] == 1).all()
+    # Masked arm exactly zero in the observed frames, distractors never move.
+    arms = seqs[0].skeleton.arm_index[batch.side]  # (B, A)
+    observed = torch.gather(batch.observed_human, 2, arms[:, None, :, None].expand(-1, 10, -1, 3))
+    assert (observed == 0).all() and batch.is_distractor.any()
+    extra = batch.objects.transpose(1, 2)[batch.is_distractor]  # (M, T, K, D)
+    assert (extra == extra[:, :1]).all()
+    # A synthetic object nobody holds stays exactly still, so its motion target is 0.
+    real = batch.object_mask & ~batch.is_distractor
+    steps = (batch.objects[:, 1:] - batch.objects[:, :-1]).abs().amax(dim=(-1, -2))  # (B, T-1, N)
+    held = torch.zeros_like(batch.motion)
+    for hand in (0, 1):
+        held |= torch.nn.functional.one_hot(batch.contact[..., hand], 9)[..., :8].bool()
+    still = ~held[:, 1:] & (steps == 0) & real[:, None]
+    assert still.any() and not batch.motion[:, 1:][still].any()
+    assert held.any() and batch.motion[held].all()
