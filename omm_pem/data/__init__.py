@@ -13,6 +13,7 @@ from .mmm import MMMFormatError, parse_mmm
 from .mmm_writer import write_mmm
 from .resample import resample
 from .sequence import CONTACT_SOURCES, ObjectMesh, Sequence
+from .synthetic import SyntheticConfig, benchmark_generation, generate_dataset, generate_sequence
 from .windows import WindowConfig, centre, uncentre
 
 __all__ = [
@@ -21,4 +22,5 @@ __all__ = [
     "WindowConfig", "WindowDataset", "collate_windows", "make_loader", "set_loader_epoch",
     "resample", "centre", "uncentre", "benchmark_windowing",
     "load_kit_mocap", "load_kit_mocap_recording", "MMMFormatError", "parse_mmm", "write_mmm",
+    "SyntheticConfig", "generate_sequence", "generate_dataset", "benchmark_generation",
 ]
