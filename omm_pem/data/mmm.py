@@ -333,22 +333,20 @@ def benchmark_parse(path: str | os.PathLike, repeat: int = 3) -> dict[str, float
 
     Args:
         path: an MMM file.
-        repeat (int): timed runs of each; the fastest counts.
+        repeat (int): timed runs of each, alternating between the two so that a change in the
+            machine's load affects both alike; the fastest run of each counts.
 
     Returns:
         dict: ``mmm_parse_mb_per_s``, ``elementtree_parse_mb_per_s``, ``speedup`` (their ratio),
         ``file_mb`` (MB = 10**6 bytes).
     """
     size_mb = os.path.getsize(path) / 1e6
-
-    def best(fn) -> float:
-        times = []
-        for _ in range(max(1, repeat)):
+    best = {parse_mmm: float("inf"), parse_mmm_elementtree: float("inf")}
+    for _ in range(max(1, repeat)):
+        for fn in best:
             t0 = time.perf_counter()
             fn(path)
-            times.append(time.perf_counter() - t0)
-        return min(times)
-
-    fast, plain = best(parse_mmm), best(parse_mmm_elementtree)
+            best[fn] = min(best[fn], time.perf_counter() - t0)
+    fast, plain = best[parse_mmm], best[parse_mmm_elementtree]
     return {"mmm_parse_mb_per_s": size_mb / fast, "elementtree_parse_mb_per_s": size_mb / plain,
             "speedup": plain / fast, "file_mb": size_mb}
