@@ -20,42 +20,54 @@ _HANDS = ("left", "right")
 
 
 def contact_from_segments(doc: MMMDocument, times: np.ndarray, names: tuple[str, ...],
-                 max_objects: int | None, log: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame contact (T, 2) and actions (T, 2) from the two Segmentations (A.7, A.10.1)."""
+                          max_objects: int | None, log: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame contact and actions from the two Segmentations (A.7, A.10.1).
+
+    Args:
+        doc (MMMDocument): the parsed file; its first Segmentation is the left hand.
+        times (np.ndarray): (T,) frame times, s; a frame belongs to the segment with
+            start <= t < end.
+        names (tuple[str, ...]): the recording's object names, in Sequence order.
+        max_objects (int | None): distinct objects one hand may hold; None for no limit.
+        log (list[str]): receives the warnings (unknown labels, ``main`` naming no object).
+
+    Returns:
+        tuple: contact (T, 2) int (object index or -1) and actions (T, 2) str (``""`` where no
+        segment covers the frame, ``"unknown"`` for a label outside the KIT vocabulary).
+    """
     segmentations = doc.segmentations or ()
-    if len(segmentations) != 2:
-        if len(segmentations) < 2:
-            raise MMMFormatError(doc.path, f"Segment holds {len(segmentations)} Segmentation; "
-                                 "expected 2 (left hand, then right hand)")
+    if len(segmentations) < 2:
+        raise MMMFormatError(doc.path, f"Segment holds {len(segmentations)} Segmentation; "
+                             "expected 2 (left hand, then right hand)")
+    if len(segmentations) > 2:
         log.append(f"Segment holds {len(segmentations)} Segmentations; the first two are used")
     index = {n: i for i, n in enumerate(names)}
     contact = np.full((times.size, 2), -1, dtype=np.int64)
     actions = np.full((times.size, 2), "", dtype=object)
     unknown: set[str] = set()
     for side, segments in enumerate(segmentations[:2]):
-        held, labels, previous = [], [], -1
+        held, labels, previous = [], [], -1  # previous: the object the segment before named
         for k, seg in enumerate(segments):
-            obj = index.get(seg.main, -1) if seg.main is not None else -1
-            if seg.main is not None and obj < 0 and seg.main not in KIT_TABLE_NAMES:
+            named = index.get(seg.main, -1) if seg.main is not None else -1
+            if seg.main is not None and named < 0 and seg.main not in KIT_TABLE_NAMES:
                 log.append(f"{_HANDS[side]} hand segment {k + 1}: main={seg.main!r} is no object "
                            "of the recording")
-            label = seg.label
+            label, obj = seg.label, named
             if label and label not in KIT_ACTION_LABELS:
                 unknown.add(label)
-                label = "unknown"
+                label = "unknown"  # holds what it names, nothing else
             elif label in NO_CONTACT_ACTIONS:
-                previous, obj = obj, -1  # the object named here may still be carried forward
-                held.append(obj), labels.append(label)
-                continue
-            elif label and obj < 0:  # an action that holds something, main missing: carry forward
+                obj = -1  # whatever main says; the name may still be carried forward
+            elif label and obj < 0:  # holds something but names nothing: carry forward
                 if previous < 0:
                     raise MMMFormatError(doc.path, f"{_HANDS[side]} hand segment {k + 1} "
                                          f"({label!r}, {seg.start}-{seg.end} s) holds an object "
                                          "but names none, and the segment before names none "
                                          "(A.10.1)", element=f"Segment/Segmentation #{side + 1}")
                 obj = previous
-            held.append(obj), labels.append(label)
-            previous = obj
+            held.append(obj)
+            labels.append(label)
+            previous = named if label in NO_CONTACT_ACTIONS else obj
         if segments:
             starts = np.array([s.start for s in segments])
             ends = np.array([s.end for s in segments])
@@ -92,7 +104,9 @@ def estimate_contact(times: np.ndarray, human: np.ndarray, objects: np.ndarray,
         human (np.ndarray): (T, J, 3) mm.
         objects (np.ndarray): (T, N, K, 3) mm.
         skeleton (Skeleton): names the hand markers.
-        distance_mm (float), speed_mm_s (float), window_s (float): the thresholds above.
+        distance_mm (float): hand-to-object marker distance that counts as near. Default: 150.
+        speed_mm_s (float): centroid speed above which an object or hand moves. Default: 20.
+        window_s (float): half-width of the speed's central difference. Default: 0.1.
 
     Returns:
         np.ndarray: (T, 2) int, per hand the object index or -1.
@@ -131,4 +145,5 @@ def _speed(times: np.ndarray, points: np.ndarray, window_s: float) -> np.ndarray
     """|x(t + w) - x(t - w)| / 2w with clamped ends: speed of (T, ..., 3) points, (T, ...)."""
     lo, hi = np.maximum(times - window_s, times[0]), np.minimum(times + window_s, times[-1])
     span = np.maximum(hi - lo, 1e-9).reshape((-1,) + (1,) * (points.ndim - 2))
-    return np.linalg.norm(resample_linear(times, points, hi) - resample_linear(times, points, lo), axis=-1) / span
+    moved = resample_linear(times, points, hi) - resample_linear(times, points, lo)
+    return np.linalg.norm(moved, axis=-1) / span

@@ -65,14 +65,17 @@ def read_subject_markers(subject: MMMMotion, skeleton: Skeleton, path: str, max_
     """The subject's marker times (T,) and positions (T, J, 3), mapped by name onto ``skeleton``."""
     markers = max(subject.sensors_of("MoCapMarker"), key=lambda s: len(s.names))
     where = f"subject Motion {subject.name!r}"
+    if markers.times.size == 0 or not markers.names:
+        raise MMMFormatError(path, f"{where}: the MoCapMarker sensor is empty; expected the "
+                             f"{skeleton.num_joints} markers of skeleton {skeleton.name!r}")
     unknown = [n for n in markers.names if n not in skeleton.joint_names]
     if unknown:
         raise MMMFormatError(path, f"{where}: unknown marker names {unknown}; expected the "
                              f"{skeleton.num_joints} markers of skeleton {skeleton.name!r}")
     missing = [n for n in skeleton.joint_names if n not in markers.names]
-    if missing or markers.times.size == 0:
-        raise MMMFormatError(path, f"{where}: markers {missing or list(skeleton.joint_names)} are "
-                             "missing entirely (no MarkerPosition in any measurement)")
+    if missing:
+        raise MMMFormatError(path, f"{where}: markers {missing} are missing entirely (no "
+                             "MarkerPosition in any measurement)")
     order = [markers.names.index(n) for n in skeleton.joint_names]
     values = fill_gaps(markers.times, markers.values[:, order], skeleton.joint_names, where, path,
                        max_gap_s, log)
@@ -92,7 +95,7 @@ def resample_linear(src: np.ndarray, values: np.ndarray, dst: np.ndarray) -> np.
 
 
 def fill_gaps(times: np.ndarray, values: np.ndarray, names, where: str, path: str,
-               max_gap_s: float, log: list[str]) -> np.ndarray:
+              max_gap_s: float, log: list[str]) -> np.ndarray:
     """Interpolate dropped marker samples (absent, NaN or exactly 0 0 0) over time.
 
     Shape:
@@ -122,7 +125,7 @@ def fill_gaps(times: np.ndarray, values: np.ndarray, names, where: str, path: st
 
 
 def read_fingers(subject: MMMMotion, skeleton: Skeleton, times: np.ndarray, path: str,
-             log: list[str]) -> np.ndarray | None:
+                 log: list[str]) -> np.ndarray | None:
     """(T, 2, F) finger angles found by joint name in any Kinematic sensor (A.5)."""
     if not skeleton.num_fingers:
         return None
@@ -136,8 +139,7 @@ def read_fingers(subject: MMMMotion, skeleton: Skeleton, times: np.ndarray, path
         log.append("no finger joints in the Kinematic sensors; fingers=None")
         return None
     if not all(map(all, found)):
-        lost = [j for hand, f in zip(wanted, found, strict=True) for j, ok in zip(hand, f,
-                                                                                   strict=True) if not ok]
+        lost = [j for hand in wanted for j in hand if j not in columns]
         raise MMMFormatError(path, f"subject Motion {subject.name!r}: finger joints {lost} are "
                              "missing from the Kinematic sensors")
     out = np.empty((times.size, 2, skeleton.num_fingers))
@@ -151,7 +153,7 @@ def read_fingers(subject: MMMMotion, skeleton: Skeleton, times: np.ndarray, path
 
 
 def read_object_markers(motion: MMMMotion, times: np.ndarray, path: str, max_gap_s: float,
-                    log: list[str]) -> np.ndarray:
+                        log: list[str]) -> np.ndarray:
     """(T, 4, 3) markers of one object, by documented name where possible (A.6)."""
     where = f"object Motion {motion.name!r}"
     sensors = [s for s in motion.sensors_of("MoCapMarker") if s.times.size and s.names]

@@ -136,7 +136,7 @@ def write_mmm(sequence: Sequence, path: str | os.PathLike, precision: int = 6) -
             _sensor("ModelPose", "", stamps, _pose_body(num), np.concatenate([root, rot], 1)),
             _marker_sensor(object_marker_names(name), stamps, seq.objects[:, n], num)])
     if seq.table is not None:
-        name = str(seq.meta.get("table_name", "kitchen_sideboard"))
+        name = str(seq.meta.get("table_name") or "kitchen_sideboard")
         markers = seq.table[:, None, :] + TABLE_MARKER_OFFSETS
         parts += _motion(name, f"{_MODEL_ROOT}/Objects/{name}/{name}.xml", "", [
             _sensor("ModelPose", "", stamps, _pose_body(num),
@@ -211,8 +211,8 @@ def _subject(seq: Sequence, stamps: list[str], num: str) -> list[str]:
               f"{_T4}<Height>{float(height)!r}</Height>\n")
     for key, tag in (("subject_mass", "Mass"), ("subject_hand_length", "HandLength")):
         if seq.meta.get(key) is not None:
-            config += f"\t\t\t\t<{tag}>{float(seq.meta[key])!r}</{tag}>\n"
-    config += "\t\t\t</ModelProcessorConfig>\n\t\t"
+            config += f"{_T4}<{tag}>{float(seq.meta[key])!r}</{tag}>\n"
+    config += f"{_T3}</ModelProcessorConfig>\n\t\t"
     sensors = [_sensor("ModelPose", "", stamps, _pose_body(num), np.concatenate([root, rot], 1)),
                _kinematic(MMM_BODY_JOINTS, stamps, None, num)]
     if seq.fingers is not None and skel.num_fingers:
