@@ -165,7 +165,12 @@ def test_segmentation_rules(tmp_path):
     (lambda t: t.replace("<JointPosition>0.01", "<JointPosition>NaN", 1), "holds NaN"),
     (lambda t: t.replace("<RootPosition>", "<RootPosition>nan ", 1), "4 numbers"),
     (lambda t: t.replace("<JointPosition>0.01 ", "<JointPosition>", 1), "43 numbers, expected 44"),
-    (lambda t: _empty_object_markers(t), "object Motion 'cutting_board_small': no MoCapMarker data"),
+    (lambda t: _empty_markers(t, "cutting_board_small"), "'cutting_board_small': no MoCapMarker data"),
+    (lambda t: _empty_markers(t, "1480"), "subject Motion '1480': the MoCapMarker sensor is empty"),
+    (lambda t: t.replace("<JointPosition>0.01", "<Nothing>0.01", 1).replace(
+        "</JointPosition>", "</Nothing>", 1), r"missing <JointPosition>.*timestep=0\)"),
+    (lambda t: _empty_markers(t, "1480").replace('type="Kinematic"', 'type="Other"'),
+     r"no subject Motion .*Motions: \['1480', 'cucumber_attachment'"),
 ])  # fmt: skip
 def test_bad_files_give_clear_errors(tmp_path, edit, match):
     rec = write_recording(tmp_path / "bad.xml", frames=20)
@@ -175,13 +180,14 @@ def test_bad_files_give_clear_errors(tmp_path, edit, match):
     assert str(rec.path) in str(info.value)
 
 
-def _empty_object_markers(text: str) -> str:
-    head, tail = text.split('<Motion name="cutting_board_small"', 1)
-    motion, rest = tail.split("</Motion>", 1)
-    before, sensor = motion.split('<Sensor version="1.0" type="MoCapMarker">', 1)
+def _empty_markers(text: str, motion: str) -> str:
+    """The file with the MoCapMarker sensor of one Motion emptied."""
+    head, tail = text.split(f'name="{motion}"', 1)
+    body, rest = tail.split("</Motion>", 1)
+    before, sensor = body.split('<Sensor version="1.0" type="MoCapMarker">', 1)
     sensor = sensor.split("</Sensor>", 1)[1]
     empty = '<Sensor type="MoCapMarker" version="1.0"><Configuration/><Data/></Sensor>'
-    return f'{head}<Motion name="cutting_board_small"{before}{empty}{sensor}</Motion>{rest}'
+    return f'{head}name="{motion}"{before}{empty}{sensor}</Motion>{rest}'
 
 
 def test_entity_bomb_fails_fast(tmp_path):
