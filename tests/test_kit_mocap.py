@@ -272,3 +272,17 @@ def test_cached_warnings_are_repeated(tmp_path):
     for _ in range(2):
         with pytest.warns(UserWarning, match="interpolated dropped marker samples"):
             load_recording(rec.path, cache_dir=tmp_path / "cache")
+
+
+def test_resampling_keeps_still_streams_exactly_still():
+    from omm_pem.data.kit_mocap_streams import resample_linear
+
+    rng = np.random.default_rng(0)
+    src = np.cumsum(rng.uniform(0.005, 0.02, 50))
+    dst = np.sort(rng.uniform(src[0] - 0.1, src[-1] + 0.1, 80))  # also outside: ends held
+    still = np.tile(rng.uniform(-900, 900, (1, 4, 3)), (50, 1, 1))
+    assert (resample_linear(src, still, dst) == still[0]).all()  # bit for bit
+    ramp = src[:, None] * [3.0, -2.0, 1.0]
+    expected = np.clip(dst, src[0], src[-1])[:, None] * [3.0, -2.0, 1.0]
+    np.testing.assert_allclose(resample_linear(src, ramp, dst), expected, rtol=1e-12)
+    assert resample_linear(src, ramp, src) is ramp

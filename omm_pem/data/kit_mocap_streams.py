@@ -83,7 +83,10 @@ def read_subject_markers(subject: MMMMotion, skeleton: Skeleton, path: str, max_
 
 
 def resample_linear(src: np.ndarray, values: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Linear interpolation along axis 0 from times ``src`` to ``dst``, end values held (A.10.2)."""
+    """Linear interpolation along axis 0 from times ``src`` to ``dst``, end values held (A.10.2).
+
+    Written as v[i] + w (v[i+1] - v[i]) so that a stream standing still stays still bit for bit.
+    """
     if src.shape == dst.shape and np.array_equal(src, dst):
         return values
     if src.size == 1:
@@ -91,7 +94,7 @@ def resample_linear(src: np.ndarray, values: np.ndarray, dst: np.ndarray) -> np.
     i = np.clip(np.searchsorted(src, dst, side="right") - 1, 0, src.size - 2)
     w = np.clip((dst - src[i]) / (src[i + 1] - src[i]), 0.0, 1.0)
     w = w.reshape((-1,) + (1,) * (values.ndim - 1))
-    return values[i] * (1.0 - w) + values[i + 1] * w
+    return values[i] + w * (values[i + 1] - values[i])
 
 
 def fill_gaps(times: np.ndarray, values: np.ndarray, names, where: str, path: str,
