@@ -123,6 +123,8 @@ class PoseEnsembleModule(nn.Module):
         tau (float): Gumbel-Softmax temperature. Default 1.0.
         pack_objects (bool): run Φ on the real objects only (padded slots cost nothing). Default
             True; False keeps shapes static (no host synchronisation) at the price of padded rows.
+        selected_in_eval (bool): in evaluation, run Φ for the selected object of each side only
+            (the same pose as refining all objects, at a fraction of the cost). Default True.
 
     Shape:
         - features: (B, N+1, F), objects first, human last
@@ -166,6 +168,7 @@ class PoseEnsembleModule(nn.Module):
         displacement: bool = False,
         tau: float = 1.0,
         pack_objects: bool = True,
+        selected_in_eval: bool = True,
     ) -> None:
         super().__init__()
         if tau <= 0:
@@ -173,7 +176,7 @@ class PoseEnsembleModule(nn.Module):
         self.feature_dim, self.label_dim = feature_dim, label_dim
         self.num_joints, self.dims, self.markers, self.fingers = num_joints, dims, markers, fingers
         self.bps_size, self.displacement, self.tau = bps_size, displacement, tau
-        self.pack_objects = pack_objects
+        self.pack_objects, self.selected_in_eval = pack_objects, selected_in_eval
         self.classifier = ContactClassifier(feature_dim, label_dim, classifier_hidden)  # φ_c2
         self.refiner = GrabNetRefiner(  # Φ
             num_joints, dims, markers, arm_index, bps_size, fingers,
@@ -201,8 +204,8 @@ class PoseEnsembleModule(nn.Module):
     ) -> PEMOutput:
         """Decode, classify contact, refine and select; see the class docstring for shapes.
 
-        ``selected_only`` defaults to ``not self.training``: Φ then runs for the selected object
-        of each side only, and ``refined`` is None.
+        ``selected_only`` defaults to ``not self.training and self.selected_in_eval``: Φ then runs
+        for the selected object of each side only, and ``refined`` is None.
         """
         self._check(features, labels, objects, object_mask, sides, base_pose, contact_override)
         if base_pose is None:
@@ -211,7 +214,7 @@ class PoseEnsembleModule(nn.Module):
         logits = self.classifier(features, labels, sides, object_mask)  # (B, S, N+1)
         beta = self.select(logits, contact_override)
         if selected_only is None:
-            selected_only = not self.training
+            selected_only = not self.training and self.selected_in_eval
         N = objects.shape[1]
         if selected_only:
             refined_all = None

@@ -1,0 +1,328 @@
+"""``omm-pem bench``: what the model and the data path cost on this machine, measured honestly.
+
+At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
+
+- a training step at batch 32 and 128, forward, backward and optimiser step separately, for the
+  full model and for the plain-heads ablation (the equal-work comparison with the authors' release);
+- inference: the full reconstruction + 20-step forecast at batch 1 (latency) and 128 (throughput);
+- FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
+  fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
+- peak memory of a batch-128 training step, in a fresh process (CPU: peak resident set size of
+  that process, torch included; CUDA: ``torch.cuda.max_memory_allocated``);
+- each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
+  dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
+  decoding vs stepping);
+- the data path: synthetic generation, MMM parsing (and a plain ElementTree parse of the same file),
+  windowing.
+
+Every time is the median of repeated runs after warm-up; the thread count is stated. CUDA timings
+synchronise the device around each measured region.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate"]
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _median_time(fn: Callable[[], Any], device: torch.device, repeats: int, warmup: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def matmul_rate(device: torch.device, n: int = 1024, repeats: int = 10) -> float:
+    """This machine's float32 matrix-multiply rate, FLOP/s (2n³ per n × n product)."""
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    seconds = _median_time(lambda: torch.mm(a, b), device, repeats, warmup=3)
+    return 2 * n**3 / seconds
+
+
+def _model_and_batch(batch_size: int, device: torch.device, **config):
+    from .data.random_batch import random_batch
+    from .model import BimanualForecaster, ForecasterConfig
+
+    cfg = ForecasterConfig(**config)
+    torch.manual_seed(0)
+    model = BimanualForecaster(cfg).to(device)
+    batch = random_batch(batch_size, num_joints=cfg.num_joints, fingers=cfg.fingers, num_objects=cfg.num_objects,
+                         markers=cfg.markers, num_classes=cfg.num_classes, bps_size=cfg.bps_size,
+                         observed=cfg.observed, future=cfg.future, seed=0).to(device)
+    return model, batch
+
+
+def _loss_fn(model, device):
+    from .losses import ForecastLoss
+
+    return ForecastLoss(torch.tensor(model.config.arm_index)).to(device)
+
+
+def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int, **config) -> dict[str, float]:
+    """Median forward, backward and optimiser times of one training step, and FLOPs per sample."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model, batch = _model_and_batch(batch_size, device, **config)
+    model.train()
+    loss_fn = _loss_fn(model, device)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    parts: dict[str, list[float]] = {"forward": [], "backward": [], "optimizer": []}
+    for i in range(warmup + repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        loss = loss_fn(model(batch), batch)["total"]
+        _sync(device)
+        t1 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        _sync(device)
+        t2 = time.perf_counter()
+        opt.step()
+        _sync(device)
+        t3 = time.perf_counter()
+        if i >= warmup:
+            for name, value in zip(parts, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+                parts[name].append(value)
+    with FlopCounterMode(display=False) as counter:
+        loss = loss_fn(model(batch), batch)["total"]
+        loss.backward()
+    result = {name: statistics.median(values) for name, values in parts.items()}
+    result["step"] = sum(result.values())
+    result["samples_per_s"] = batch_size / result["step"]
+    result["flops_per_sample"] = counter.get_total_flops() / batch_size
+    result["parameters"] = sum(p.numel() for p in model.parameters())
+    return result
+
+
+def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, **config) -> dict[str, float]:
+    """Median time of the full reconstruction + forecast in evaluation mode."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model, batch = _model_and_batch(batch_size, device, **config)
+    model.eval()
+    with torch.inference_mode():
+        seconds = _median_time(lambda: model(batch), device, repeats, warmup)
+        with FlopCounterMode(display=False) as counter:
+            model(batch)
+    return {"seconds": seconds, "samples_per_s": batch_size / seconds,
+            "flops_per_sample": counter.get_total_flops() / batch_size}
+
+
+def fast_paths(device: torch.device, repeats: int, warmup: int) -> dict[str, dict[str, float]]:
+    """Each fast path against the plain path it replaces, on the same inputs, in this run."""
+    from .graph_gru import GraphGRU
+
+    out: dict[str, dict[str, float]] = {}
+    B, T, E, C, H = 128, 29, 9, 128, 256
+    v = torch.randn(B, T, E, C, device=device)
+    mask = torch.ones(B, E, dtype=torch.bool, device=device)
+    mask[: B // 2, 5:8] = False
+    gru = GraphGRU(C, H).to(device)
+    ref = GraphGRU(C, H, message="pyg").to(device)
+    ref.load_state_dict(gru.state_dict())
+
+    def stepping():
+        h = gru.initial_state(gru.messages(v[:, 0], mask))
+        for t in range(T):
+            h = gru.step(v[:, t], mask, h)
+
+    with torch.no_grad():
+        fast = _median_time(lambda: gru.encode(v, mask), device, repeats, warmup)
+        slow = _median_time(stepping, device, repeats, warmup)
+        out["whole_window_encoding"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        fast = _median_time(lambda: gru.messages(v, mask), device, repeats, warmup)
+        slow = _median_time(lambda: ref.messages(v, mask), device, repeats, warmup)
+        out["dense_message_passing"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+
+    model, batch = _model_and_batch(128, device)
+    model.eval()
+    pem = model.fc_heads.pem
+    with torch.inference_mode():
+        fast = _median_time(lambda: model(batch), device, repeats, warmup)
+        pem.selected_in_eval = False  # the plain path: Φ for every (side, object) pair
+        try:
+            slow = _median_time(lambda: model(batch), device, repeats, warmup)
+        finally:
+            pem.selected_in_eval = True
+        out["refiner_selected_only_eval"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        past = batch.past("human"), batch.past("fingers"), batch.past("objects")
+        fast = _median_time(lambda: model.forecast(batch, *past, teacher_forcing=True, batched=True),
+                            device, repeats, warmup)
+        slow = _median_time(lambda: model.forecast(batch, *past, teacher_forcing=True, batched=False),
+                            device, repeats, warmup)
+        out["batched_teacher_forcing"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+    return out
+
+
+def peak_train_memory_mb(batch_size: int, device: torch.device) -> float:
+    """Peak memory of one training step at ``batch_size``, measured in a fresh process."""
+    code = (
+        "import resource, sys, torch\n"
+        "from omm_pem.bench import _model_and_batch, _loss_fn\n"
+        f"torch.set_num_threads({torch.get_num_threads()})\n"
+        f"device = torch.device({str(device)!r})\n"
+        f"model, batch = _model_and_batch({batch_size}, device)\n"
+        "loss = _loss_fn(model, device)(model.train()(batch), batch)['total']\n"
+        "loss.backward()\n"
+        "if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
+        "else: print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def data_path(quick: bool) -> dict[str, float]:
+    """Synthetic generation, MMM parsing (ours and plain ElementTree) and windowing rates."""
+    from .data.bench_data import benchmark_windowing
+    from .data.mmm import benchmark_parse
+    from .data.mmm_writer import write_mmm
+    from .data.synthetic import TASKS, benchmark_generation, generate_sequence
+    from .data.windows import WindowConfig
+
+    result = {"synthetic_recordings_per_s": benchmark_generation(4 if quick else 20)}
+    sequences = [generate_sequence(task, 7) for task in TASKS[: 3 if quick else len(TASKS)]]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_mmm(sequences[0], Path(tmp) / "recording.xml")
+        parse = benchmark_parse(path, repeat=2 if quick else 5)
+    result.update(mmm_parse_mb_per_s=parse["mmm_parse_mb_per_s"],
+                  elementtree_parse_mb_per_s=parse["elementtree_parse_mb_per_s"], mmm_file_mb=parse["file_mb"])
+    result["windows_per_s"] = benchmark_windowing(sequences, WindowConfig(bps_points=0), n=256 if quick else 2000)
+    return result
+
+
+def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None = None,
+                  repeats: int | None = None, data: bool = True) -> dict[str, Any]:
+    """Run every measurement; return a flat dict with stable keys (see the module docstring)."""
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
+                       ("cpu" if device == "auto" else device))
+    if threads is not None:
+        torch.set_num_threads(threads)
+    repeats = repeats or (3 if quick else 7)
+    warmup = 1 if quick else 2
+    started = time.perf_counter()
+    rate = matmul_rate(dev)
+    cpu = f"cpu ({platform.processor() or platform.machine()})"
+    result: dict[str, Any] = {
+        "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "quick": quick,
+        "repeats": repeats,
+        "matmul_flops_per_s": rate,
+    }
+    b1 = inference(1, dev, repeats * 3, warmup)
+    b128 = inference(128, dev, repeats, warmup)
+    result.update(infer_b1_ms=b1["seconds"] * 1e3, infer_b128_samples_per_s=b128["samples_per_s"],
+                  infer_flops_per_sample=b128["flops_per_sample"])
+    for bs in ((128,) if quick else (32, 128)):
+        step = train_step(bs, dev, repeats, warmup)
+        for key in ("forward", "backward", "optimizer", "step"):
+            result[f"train_b{bs}_{key}_ms"] = step[key] * 1e3
+        result[f"train_b{bs}_samples_per_s"] = step["samples_per_s"]
+        result[f"train_b{bs}_flops_per_sample"] = step["flops_per_sample"]
+        result[f"train_b{bs}_flop_fraction"] = step["flops_per_sample"] * bs / step["step"] / rate
+        result["parameters"] = step["parameters"]
+    plain = train_step(128, dev, repeats, warmup, use_modules=False)
+    result.update(plain_heads_train_b128_samples_per_s=plain["samples_per_s"],
+                  plain_heads_train_b128_flops_per_sample=plain["flops_per_sample"],
+                  plain_heads_train_b128_flop_fraction=plain["flops_per_sample"] * 128 / plain["step"] / rate,
+                  plain_heads_parameters=plain["parameters"])
+    result["train_b128_peak_mb"] = peak_train_memory_mb(128, dev)
+    result["fast_paths"] = fast_paths(dev, repeats, warmup)
+    if data:
+        result.update(data_path(quick))
+    result["wall_s"] = time.perf_counter() - started
+    return result
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """A readable summary of :func:`run_benchmark`'s result."""
+    lines = [f"device: {result['device']}  threads: {result['threads']}  torch {result['torch']}  "
+             f"matmul rate: {result['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s"]
+    lines.append(f"parameters: {result['parameters']:,} (plain heads {result['plain_heads_parameters']:,})")
+    lines.append(f"inference: batch 1 {result['infer_b1_ms']:.2f} ms; batch 128 "
+                 f"{result['infer_b128_samples_per_s']:.0f} samples/s "
+                 f"({result['infer_flops_per_sample'] / 1e6:.1f} MFLOP/sample)")
+    for bs in (32, 128):
+        if f"train_b{bs}_step_ms" in result:
+            lines.append(
+                f"train b{bs}: forward {result[f'train_b{bs}_forward_ms']:.0f} ms, backward "
+                f"{result[f'train_b{bs}_backward_ms']:.0f} ms, optimiser {result[f'train_b{bs}_optimizer_ms']:.1f} ms"
+                f" -> {result[f'train_b{bs}_samples_per_s']:.1f} samples/s, "
+                f"{result[f'train_b{bs}_flops_per_sample'] / 1e6:.1f} MFLOP/sample, "
+                f"{100 * result[f'train_b{bs}_flop_fraction']:.1f}% of the matmul rate")
+    lines.append(f"plain heads train b128: {result['plain_heads_train_b128_samples_per_s']:.1f} samples/s, "
+                 f"{result['plain_heads_train_b128_flops_per_sample'] / 1e6:.1f} MFLOP/sample, "
+                 f"{100 * result['plain_heads_train_b128_flop_fraction']:.1f}% of the matmul rate")
+    lines.append(f"peak memory, train b128: {result['train_b128_peak_mb']:.0f} MB")
+    for name, v in result["fast_paths"].items():
+        lines.append(f"fast path {name}: {v['fast_s'] * 1e3:.1f} ms vs {v['plain_s'] * 1e3:.1f} ms plain "
+                     f"({v['speedup']:.2f}x)")
+    if "windows_per_s" in result:
+        lines.append(f"data: synthetic {result['synthetic_recordings_per_s']:.1f} recordings/s; MMM parse "
+                     f"{result['mmm_parse_mb_per_s']:.1f} MB/s (ElementTree {result['elementtree_parse_mb_per_s']:.1f}"
+                     f" MB/s); windowing {result['windows_per_s']:.0f} windows/s")
+    lines.append(f"wall time: {result['wall_s']:.0f} s")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``omm-pem bench``."""
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes; finishes in under two minutes")
+    parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:N]")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--repeats", type=int, default=None, help="timed repeats per measurement (median reported)")
+    parser.add_argument("--no-data", action="store_true", help="skip the data-path measurements")
+    parser.add_argument("--json", metavar="FILE", default=None, help="also write the results as JSON to FILE")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run ``omm-pem bench`` with parsed arguments."""
+    result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data)
+    print(format_report(result))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(result, fh, indent=2, sort_keys=True)
+        os.replace(tmp, path)
+        print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: ``python -m omm_pem.bench [--quick] [--json FILE]``."""
+    parser = argparse.ArgumentParser(prog="omm-pem bench", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
