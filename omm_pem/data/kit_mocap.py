@@ -115,7 +115,7 @@ def load_recording(
                "max_gap_s": max_gap_s, "max_objects_per_hand": max_objects_per_hand,
                "object_order": object_order}
     path = Path(path)
-    cached = None if cache_dir is None else _cache_file(path, Path(cache_dir), options)
+    cached = None if cache_dir is None else _cache_file(path, Path(cache_dir).expanduser(), options)
     if cached is not None and cached.exists():
         try:
             seq = Sequence.load(cached)
