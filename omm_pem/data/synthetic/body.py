@@ -131,33 +131,32 @@ class BodyMotion:
         roll = rotation_about(np.array([0.0, 1.0, 0.0]), self.roll)
         return rot_z(-self.turn) @ rot_x(-self.pitch) @ roll
 
-    def place(self, body: Body) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    def place(self, body: Body) -> tuple[np.ndarray, np.ndarray]:
         """Trunk, head and leg markers in the world, and the shoulder joint centres.
 
         Returns:
-            A dict marker name -> (T, 3) world positions, and the shoulder joint centres
-            (T, 2, 3) (left, right).
+            The :data:`TRUNK_MARKERS` in that order, (T, 35, 3), and the shoulder joint centres
+            (T, 2, 3) (left, right), world mm.
         """
         H = body.height
         rest = body.rest_markers()
-        heading = rot_z(np.array(self.yaw))
+        m = np.stack([rest[n] for n in TRUNK_MARKERS])  # (M, 3)
+        base = [n if n == "L3" or n[0] not in "LR" else n[1:] for n in TRUNK_MARKERS]
+        in_head = np.array([b in _HEAD for b in base])
+        in_upper = np.array([b in _UPPER for b in base])
+        share = np.array([_SWAY_SHARE.get(b, 0.0) for b in base])
         upper = self.upper_rotation()  # (T, 3, 3)
-        pivot = np.array(_PIVOT) * H
-        neck = np.array(_NECK) * H
-        head = upper @ rot_x(-self.head_pitch)  # (T, 3, 3)
-        local: dict[str, np.ndarray] = {}
-        for name, m in rest.items():
-            base = name[1:] if name[0] in "LR" and name not in ("L3",) else name
-            if base in _HEAD:
-                local[name] = pivot + upper @ (neck - pivot) + head @ (m - neck) + self.sway
-            elif base in _UPPER:
-                local[name] = pivot + upper @ (m - pivot) + self.sway
-            else:
-                local[name] = m + _SWAY_SHARE.get(base, 0.0) * self.sway
-        world = {k: v @ heading.T + self.root for k, v in local.items()}
-        gh = body.rest_shoulder_joints()
-        shoulders = np.stack([pivot + upper @ (g - pivot) + self.sway for g in gh], axis=1)
-        return world, shoulders @ heading.T + self.root
+        head = upper @ rot_x(-self.head_pitch)
+        pivot, neck = np.array(_PIVOT) * H, np.array(_NECK) * H
+        local = m[None] + share[None, :, None] * self.sway[:, None]  # legs and pelvis  (T, M, 3)
+        rotated = pivot + np.einsum("tij,mj->tmi", upper, m[in_upper] - pivot)
+        local[:, in_upper] = rotated + self.sway[:, None]
+        nod = np.einsum("tij,mj->tmi", head, m[in_head] - neck)
+        local[:, in_head] = (pivot + upper @ (neck - pivot))[:, None] + nod + self.sway[:, None]
+        gh = body.rest_shoulder_joints() - pivot
+        shoulders = pivot + np.einsum("tij,mj->tmi", upper, gh) + self.sway[:, None]
+        heading = rot_z(np.array(self.yaw))
+        return local @ heading.T + self.root, shoulders @ heading.T + self.root
 
     def shoulder_frame(self) -> np.ndarray:
         """World rotation of the upper body (columns: right, forward, up), (T, 3, 3)."""

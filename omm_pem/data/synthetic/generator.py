@@ -15,7 +15,7 @@ import numpy as np
 from ...skeleton import KIT_MMM_MARKERS, Skeleton
 from ..sequence import Sequence
 from ..vocab import KIT_OBJECT_LOOKUP_ORDER
-from .body import Body, BodyMotion
+from .body import TRUNK_MARKERS, Body, BodyMotion
 from .config import SyntheticConfig
 from .geometry import Pose, rot_z
 from .ik import arm_markers, finger_angles, hand_frame_from_fingers, solve_arm
@@ -67,8 +67,7 @@ def generate_sequence(task: str, seed: int, config: SyntheticConfig | None = Non
 
     human = np.empty((T, len(KIT_MMM_MARKERS), 3))
     index = {m: i for i, m in enumerate(KIT_MMM_MARKERS)}
-    for name, xyz in trunk.items():
-        human[:, index[name]] = xyz
+    human[:, [index[m] for m in TRUNK_MARKERS]] = trunk
     initial = [pose for _, pose in scene.objects]
     moved: dict[int, Pose] = {}
     markers: dict[int, np.ndarray] = {}

@@ -40,16 +40,15 @@ def exp_map(rotvec: np.ndarray) -> np.ndarray:
         rotvec (..., 3) -> (..., 3, 3).
     """
     rotvec = np.asarray(rotvec, dtype=np.float64)
-    theta = np.linalg.norm(rotvec, axis=-1)[..., None, None]
-    k = rotvec / np.maximum(theta[..., 0], _EPS)
-    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    zero = np.zeros_like(kx)
-    skew = np.stack(
-        [np.stack([zero, -kz, ky], -1), np.stack([kz, zero, -kx], -1), np.stack([-ky, kx, zero], -1)],
-        -2,
-    )
-    eye = np.broadcast_to(np.eye(3), skew.shape)
-    return eye + np.sin(theta) * skew + (1.0 - np.cos(theta)) * (skew @ skew)
+    theta = np.linalg.norm(rotvec, axis=-1)
+    x, y, z = np.moveaxis(rotvec / np.maximum(theta, _EPS)[..., None], -1, 0)
+    c, s = np.cos(theta), np.sin(theta)
+    C = 1.0 - c
+    R = np.empty(rotvec.shape + (3,))
+    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = c + x * x * C, x * y * C - z * s, x * z * C + y * s
+    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = y * x * C + z * s, c + y * y * C, y * z * C - x * s
+    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = z * x * C - y * s, z * y * C + x * s, c + z * z * C
+    return R
 
 
 def log_map(R: np.ndarray) -> np.ndarray:

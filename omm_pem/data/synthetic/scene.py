@@ -19,7 +19,10 @@ from .geometry import Pose, rot_z, rotation_about, smoothstep, unit
 from .objects import ObjectModel, grasp_pose, object_model, rest_height, rest_pose
 from .timeline import HandPlan
 
-__all__ = ["Stage", "Rand", "TaskScene", "holder_and_tool", "tool_rotation", "keyframe_path", "UP"]
+__all__ = [
+    "Stage", "Rand", "TaskScene", "holder_and_tool", "tool_rotation", "keyframe_path", "flat", "at_tip",
+    "tool_yaw", "UP",
+]  # fmt: skip
 
 UP = np.array([0.0, 0.0, 1.0])
 ToolPath = Callable[[np.ndarray, float], Pose]
@@ -115,6 +118,23 @@ class TaskScene:
     roles: dict[str, str] = field(default_factory=dict)
 
 
+def flat(v: np.ndarray) -> np.ndarray:
+    """The horizontal part of ``v``, normalised."""
+    return unit(np.asarray(v, dtype=np.float64) * np.array([1.0, 1.0, 0.0]))
+
+
+def at_tip(model: ObjectModel, R: np.ndarray, tip: np.ndarray) -> Pose:
+    """The tool pose whose functional point lies at ``tip`` with orientation ``R`` (vectorised)."""
+    tip = np.asarray(tip, dtype=np.float64)
+    R = np.broadcast_to(R, tip.shape[:-1] + (3, 3))
+    return Pose(R, tip - (R @ model.tip))
+
+
+def tool_yaw(sigma: float, st: Stage) -> float:
+    """Yaw of a tool lying across the table beside the tool hand, its head towards the middle."""
+    return (np.pi if sigma > 0 else 0.0) + st.rand.place(-0.3, 0.3)
+
+
 def tool_rotation(R0: np.ndarray, axis: np.ndarray, ref: np.ndarray, ref_to: np.ndarray,
                   heading: np.ndarray, pitch: np.ndarray | float) -> np.ndarray:  # fmt: skip
     """Orientation of a tool in use, from its orientation ``R0`` lying on the table.
@@ -186,13 +206,17 @@ def holder_and_tool(st: Stage, task: str, holder: tuple[ObjectModel, Pose], tool
     ps.to("Approach", r.dur(0.8, 1.2), grasp_s)
     raised = Pose(t0.R, t0.p + UP * r.amp(60.0, 110.0))
     ps.to("Move", r.dur(0.5, 0.8), raised @ off_s.inv())
-    carry_in = r.dur(0.7, 1.1)
-    if ps.t + carry_in < ready + 0.2:
-        ps.stay("Move", ready + 0.2 - ps.t - carry_in)
-    path, main = action(max(2.0, duration - ps.t - carry_in - 3.8))
-    ps.to("Move", carry_in, path(np.zeros(1), main)[0] @ off_s.inv(), carried=True)
+    carry_in, descend = r.dur(0.6, 1.0), r.dur(0.35, 0.55)
+    if ps.t + carry_in + descend < ready + 0.2:
+        ps.stay("Move", ready + 0.2 - ps.t - carry_in - descend)
+    path, main = action(max(2.0, duration - ps.t - carry_in - descend - 4.3))
+    first, last = path(np.zeros(1), main)[0], path(np.full(1, main), main)[0]
+    hover = r.amp(30.0, 60.0)  # come in from above and leave upwards, clear of rims and walls
+    ps.to("Move", carry_in, Pose(first.R, first.p + UP * hover) @ off_s.inv(), carried=True)
+    ps.to("Move", descend, first @ off_s.inv(), carried=True)
     ps.path(task, main, lambda t, d: path(t, d) @ off_s.inv(), carried=True)
     done = ps.t
+    ps.to("Move", r.dur(0.35, 0.55), Pose(last.R, last.p + UP * hover) @ off_s.inv(), carried=True)
     back = Pose(rot_z(np.array(r.place(-0.2, 0.2))) @ t0.R,
                 t0.p + np.array([r.place(-25, 25), r.place(-25, 25), 0.0]))  # fmt: skip
     ps.to("Move", r.dur(0.7, 1.1), Pose(back.R, back.p + UP * r.amp(40.0, 80.0)) @ off_s.inv())

@@ -1,4 +1,5 @@
-"""The task scripts: nine bimanual kitchen tasks modelled on the KIT main actions.
+"""The task scripts: nine bimanual kitchen tasks modelled on the KIT main actions (the bowl tasks
+Stir, Mix and Scoop live in ``bowl_tasks.py``).
 
 Each script places the task's objects (KIT classes of ``ACTION_OBJECTS``) on the table and
 describes what the hands do. ``σ`` is +1 when the right hand uses the tool (as for the right-handed
@@ -11,29 +12,14 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .bowl_tasks import mix, scoop, stir
 from .geometry import Pose, ramped_phase, rot_x, rotation_about, smoothstep, unit
-from .objects import object_model
-from .scene import UP, Stage, TaskScene, holder_and_tool, keyframe_path, tool_rotation
+from .scene import UP, Stage, TaskScene, at_tip, flat, holder_and_tool, tool_rotation, tool_yaw
 from .timeline import HandPlan
 
 __all__ = ["TASKS", "TASK_SCRIPTS"]
 
 _DOWN = -UP
-
-
-def _flat(v: np.ndarray) -> np.ndarray:
-    return unit(np.asarray(v, dtype=np.float64) * np.array([1.0, 1.0, 0.0]))
-
-
-def _at_tip(model, R: np.ndarray, tip: np.ndarray) -> Pose:
-    """The tool pose whose functional point lies at ``tip`` with orientation ``R`` (vectorised)."""
-    tip = np.asarray(tip, dtype=np.float64)
-    R = np.broadcast_to(R, tip.shape[:-1] + (3, 3))
-    return Pose(R, tip - (R @ model.tip))
-
-
-def _tool_yaw(sigma: float, st: Stage) -> float:  # tools lie across, head towards the middle
-    return (np.pi if sigma > 0 else 0.0) + st.rand.place(-0.3, 0.3)
 
 
 def cut(st: Stage, holder: int, duration: float) -> TaskScene:
@@ -44,7 +30,7 @@ def cut(st: Stage, holder: int, duration: float) -> TaskScene:
     cuc = st.put("cucumber_cut", bx + sigma * r.place(-30, 10), bd + r.place(-15, 15),
                  -sigma * np.pi / 2 + r.place(-0.15, 0.15), on=board[0].extents[1])  # fmt: skip
     knife = st.put("knife_black", bx + sigma * (310 + r.place(0, 50)), r.place(50, 110),
-                   _tool_yaw(sigma, st), flip=sigma < 0)  # fmt: skip
+                   tool_yaw(sigma, st), flip=sigma < 0)  # fmt: skip
     (cm, c0), (km, k0) = cuc, knife
     axis = c0.R @ np.array([0.0, 1.0, 0.0])  # towards the free end
     heading = unit(np.array([-sigma * r.amp(0.1, 0.35), 1.0, 0.0]))
@@ -60,7 +46,7 @@ def cut(st: Stage, holder: int, duration: float) -> TaskScene:
             ph = ramped_phase(t, d, period, min(0.4, d / 4))
             tip = c0.p + (s0 - slice_ * ph / (2 * np.pi))[:, None] * axis
             tip[:, 2] = board_top + (cm.extents[0] + lift) * (0.5 + 0.5 * np.cos(ph))
-            return _at_tip(km, R_use, tip + saw * np.sin(ph)[:, None] * heading)
+            return at_tip(km, R_use, tip + saw * np.sin(ph)[:, None] * heading)
 
         return path, main
 
@@ -78,7 +64,7 @@ def pour(st: Stage, holder: int, duration: float) -> TaskScene:
     bottle = st.put(bottle_name, sigma * r.place(180, 260), r.place(70, 160), r.place(-np.pi, np.pi))
     extra = st.put(spare, sigma * r.place(-150, 50), r.place(320, 420), r.place(-np.pi, np.pi))
     (cm, c0), (bm, b0) = cup, bottle
-    side = _flat(b0.p - c0.p)
+    side = flat(b0.p - c0.p)
     cup_top = c0.p + UP * cm.extents[1] / 2
     beside = c0.p + side * (cm.extents[0] / 2 + bm.extents[0] / 2 + 25)
     beside[2] = cup_top[2] + 15 + bm.extents[1] / 2
@@ -91,109 +77,11 @@ def pour(st: Stage, holder: int, duration: float) -> TaskScene:
         def path(t, d):
             k = smoothstep(t / ramp) * (1.0 - smoothstep((t - d + ramp) / ramp))
             R = rotation_about(tilt_axis, top * k + 0.06 * np.sin(2 * np.pi * t / wobble) * k) @ b0.R
-            return _at_tip(bm, R, mouth0 + k[:, None] * (mouth1 - mouth0))
+            return at_tip(bm, R, mouth0 + k[:, None] * (mouth1 - mouth0))
 
         return path, float(np.clip(suggested, 2.5, 6.0))
 
     return holder_and_tool(st, "Pour", cup, bottle, [extra], action, holder, duration)
-
-
-def _bowl_and_tool(st: Stage, sigma: float, tool_name: str, bowl_name: str = "mixing_bowl_green"):
-    r = st.rand
-    bowl_model = object_model(bowl_name)
-    radius = bowl_model.extents[0] / 2
-    bowl = st.put(bowl_name, -sigma * r.place(0, 50), radius + r.place(0, 40), r.place(-np.pi, np.pi))
-    half = object_model(tool_name).extents[0] / 2
-    tool = st.put(tool_name, sigma * (radius + 20 + half + r.place(0, 30)), r.place(50, 110),
-                  _tool_yaw(sigma, st))  # fmt: skip
-    return bowl, tool, radius
-
-
-def _circling(st: Stage, bowl, tool, radius: float, sigma: float, task: str):
-    """Stir-like action: the tool's head circles inside the bowl (Stir, Mix)."""
-    r = st.rand
-    (bm, b0), (tm, t0) = bowl, tool
-    bottom = b0.p[2] - bm.extents[1] / 2 + 4
-    heading0 = _flat(b0.p - t0.p)
-    rad = r.amp(0.2, 0.4) * radius
-    depth, period, turn = r.amp(25, 50), r.amp(0.55, 1.1), 1.0 if r.coin(0.5) else -1.0
-    pitch, start = r.amp(1.0, 1.3), 0.0 if sigma > 0 else np.pi
-    toss = r.amp(20, 50) if task == "Mix" else 0.0
-
-    def action(suggested: float):
-        def path(t, d):
-            ph = start + turn * ramped_phase(t, d, period, 0.5)
-            if toss:  # mixing: the head dives and lifts along a stroke that slowly turns
-                direction = heading0[None, :] * np.cos(ph)[:, None] + np.cross(UP, heading0) * 0.3
-                tip = b0.p + rad * direction
-                tip[:, 2] = bottom + depth + toss * (0.5 + 0.5 * np.sin(ph))
-                R = tool_rotation(t0.R, (1, 0, 0), (0, 1, 0), UP, heading0, pitch - 0.25 + 0.25 * np.sin(ph))
-            else:
-                tip = b0.p + rad * np.stack([np.cos(ph), 0.8 * np.sin(ph), np.zeros_like(ph)], -1)
-                tip[:, 2] = bottom + depth
-                R = tool_rotation(t0.R, (1, 0, 0), (0, 1, 0), UP, heading0, pitch + 0.1 * np.sin(ph))
-            return _at_tip(tm, R, tip)
-
-        return path, suggested
-
-    return action
-
-
-def stir(st: Stage, holder: int, duration: float) -> TaskScene:
-    """One hand holds the bowl; the other stirs inside it with the whisk or the spoon."""
-    r, sigma = st.rand, 1.0 - 2.0 * holder
-    tool_name = r.choice(("egg_whisk", "tablespoon"))
-    bowl, tool, radius = _bowl_and_tool(st, sigma, tool_name, r.choice(("mixing_bowl_green", "mixing_bowl_small")))
-    extras = [st.put("cup_large", sigma * r.place(-100, 100), r.place(330, 420), r.place(-np.pi, np.pi))]
-    action = _circling(st, bowl, tool, radius, sigma, "Stir")
-    return holder_and_tool(st, "Stir", bowl, tool, extras, action, holder, duration)
-
-
-def mix(st: Stage, holder: int, duration: float) -> TaskScene:
-    """One hand holds the bowl; the other tosses the salad with the fork or the spoon."""
-    r, sigma = st.rand, 1.0 - 2.0 * holder
-    tool_name = r.choice(("salad_fork", "salad_spoon"))
-    spare = "salad_spoon" if tool_name == "salad_fork" else "salad_fork"
-    bowl, tool, radius = _bowl_and_tool(st, sigma, tool_name)
-    half = object_model(spare).extents[0] / 2
-    extras = [st.put(spare, -sigma * (radius + 20 + half + r.place(0, 30)), r.place(50, 110),
-                     (0.0 if sigma > 0 else np.pi) + r.place(-0.3, 0.3))]  # fmt: skip
-    action = _circling(st, bowl, tool, radius, sigma, "Mix")
-    return holder_and_tool(st, "Mix", bowl, tool, extras, action, holder, duration)
-
-
-def scoop(st: Stage, holder: int, duration: float) -> TaskScene:
-    """One hand holds the bowl; the other scoops from it into a plate or cup with a spoon."""
-    r, sigma = st.rand, 1.0 - 2.0 * holder
-    bowl, tool, radius = _bowl_and_tool(st, sigma, r.choice(("ladle", "tablespoon", "salad_spoon")))
-    target_name = r.choice(("plate_dish", "cup_large", "cup_small"))
-    if target_name == "plate_dish":
-        target = st.put(target_name, sigma * r.place(190, 230), r.place(340, 390), r.place(-np.pi, np.pi))
-    else:
-        target = st.put(target_name, sigma * r.place(150, 200), r.place(260, 320), r.place(-np.pi, np.pi))
-    (bm, b0), (tm, t0), (gm, g0) = bowl, tool, target
-    towards = _flat(b0.p - t0.p)
-    bottom = b0.p[2] - bm.extents[1] / 2 + 4
-    rim = b0.p[2] + bm.extents[1] / 2
-    dip = b0.p - towards * r.amp(10, 40)
-    dip[2] = bottom + r.amp(25, 40)
-    up_ = b0.p - towards * r.amp(40, 70)
-    up_[2] = rim + r.amp(40, 70)
-    over = g0.p + UP * (gm.extents[1] / 2 + r.amp(40, 70))
-    R_dip = tool_rotation(t0.R, (1, 0, 0), (0, 1, 0), UP, towards, r.amp(0.8, 1.0))
-    R_up = tool_rotation(t0.R, (1, 0, 0), (0, 1, 0), UP, _flat(over - up_ + towards * 50), r.amp(0.3, 0.45))
-    R_pour = rotation_about(R_up @ np.array([1.0, 0.0, 0.0]), sigma * r.amp(1.1, 1.5)) @ R_up
-    keys = [_at_tip(tm, R_dip, dip), _at_tip(tm, R_up, up_), _at_tip(tm, R_up, over),
-            _at_tip(tm, R_pour, over), _at_tip(tm, R_up, over), _at_tip(tm, R_up, up_)]  # fmt: skip
-    steps = [r.amp(0.5, 0.8), r.amp(0.6, 0.9), r.amp(0.4, 0.6), r.amp(0.3, 0.5), r.amp(0.6, 0.9),
-             r.amp(0.5, 0.8)]  # fmt: skip
-    cycle = float(sum(steps))
-
-    def action(suggested: float):
-        n = int(np.clip(round(suggested / cycle), 1, 4))
-        return keyframe_path(keys * n + keys[:1], steps * n), n * cycle
-
-    return holder_and_tool(st, "Scoop", bowl, tool, [target], action, holder, duration)
 
 
 def wipe(st: Stage, holder: int, duration: float) -> TaskScene:
@@ -217,7 +105,7 @@ def wipe(st: Stage, holder: int, duration: float) -> TaskScene:
         def path(t, d):
             ph = turn * ramped_phase(t, d, period, 0.5)
             tip = surface + rad * np.stack([np.cos(ph), ecc * np.sin(ph), np.zeros_like(ph)], -1)
-            return _at_tip(sm, rotation_about(UP, 0.2 * np.sin(ph)) @ R0, tip)
+            return at_tip(sm, rotation_about(UP, 0.2 * np.sin(ph)) @ R0, tip)
 
         return path, suggested
 
@@ -231,7 +119,7 @@ def peel(st: Stage, holder: int, duration: float) -> TaskScene:
     board = st.put("cutting_board_small", bx, bd, np.pi / 2 + r.place(-0.12, 0.12))
     cuc = st.put("cucumber_peel", bx + r.place(-20, 20), bd + r.place(-15, 15),
                  sigma * np.pi / 2 + r.place(-0.15, 0.15), on=board[0].extents[1])  # fmt: skip
-    peeler = st.put("peeler", sigma * (260 + r.place(0, 50)), r.place(40, 100), _tool_yaw(sigma, st))
+    peeler = st.put("peeler", sigma * (260 + r.place(0, 50)), r.place(40, 100), tool_yaw(sigma, st))
     bowl = st.put("mixing_bowl_green", sigma * r.place(0, 120), r.place(370, 440), r.place(-np.pi, np.pi))
     (cm, c0), (pm, q0) = cuc, peeler
     axis = c0.R @ np.array([0.0, 0.0, 1.0])  # towards the free end
@@ -247,7 +135,7 @@ def peel(st: Stage, holder: int, duration: float) -> TaskScene:
             ph = ramped_phase(t, d, period, 0.4)
             tip = c0.p + (mid - amp * np.cos(ph))[:, None] * axis
             tip = tip + UP * (cm.extents[0] / 2 + 20 * np.maximum(0.0, -np.sin(ph)))[:, None]
-            return _at_tip(pm, R_use, tip)
+            return at_tip(pm, R_use, tip)
 
         return path, suggested
 
@@ -260,19 +148,22 @@ def transfer(st: Stage, holder: int, duration: float) -> TaskScene:
     board = st.put("cutting_board_small", -sigma * r.place(60, 110), 75 + r.place(10, 40),
                    np.pi / 2 + r.place(-0.1, 0.1))  # fmt: skip
     bowl = st.put("mixing_bowl_green", sigma * r.place(180, 220), r.place(300, 340), r.place(-np.pi, np.pi))
-    knife = st.put("knife_black", sigma * r.place(260, 320), r.place(25, 45), _tool_yaw(sigma, st),
+    knife = st.put("knife_black", sigma * r.place(260, 320), r.place(25, 45), tool_yaw(sigma, st),
                    flip=sigma < 0)  # fmt: skip
     (bm, b0), (wm, w0), (km, k0) = board, bowl, knife
     end_local = np.array([0.0, 0.0, sigma * bm.extents[2] / 2])
-    direction = _flat(w0.p - b0.p)
-    yaw = np.arctan2(np.cross(_flat(b0.R @ end_local), direction)[2], np.dot(_flat(b0.R @ end_local), direction))
-    Q = rotation_about(unit(np.cross(UP, direction)), r.amp(0.25, 0.45)) @ rotation_about(UP, yaw)
+    direction = flat(w0.p - b0.p)
+    yaw = np.arctan2(np.cross(flat(b0.R @ end_local), direction)[2], np.dot(flat(b0.R @ end_local), direction))
+    Q = rotation_about(unit(np.cross(UP, direction)), r.amp(0.15, 0.3)) @ rotation_about(UP, yaw)
     end_target = w0.p - direction * r.amp(30, 60)
-    end_target[2] = w0.p[2] + wm.extents[1] / 2 + r.amp(30, 60)
+    end_target[2] = w0.p[2] + wm.extents[1] / 2 + r.amp(0, 15)
     lift = Pose(Q @ b0.R, end_target - Q @ b0.R @ end_local)
     along = unit(b0.R @ end_local)
     top = b0.p + UP * bm.extents[1] / 2
-    R_use = tool_rotation(k0.R, (1, 0, 0), (0, 0, 1), _DOWN, sigma * unit(np.cross(UP, along)), 0.1)
+    blade = sigma * unit(np.cross(UP, along))  # the blade lies across the board
+    R_use = rotation_about(blade, -sigma * r.amp(0.4, 0.6)) @ tool_rotation(
+        k0.R, (1, 0, 0), (0, 0, 1), _DOWN, blade, 0.1
+    )
     s0, s1, period = r.amp(-60, 0), r.amp(100, 135), r.amp(0.9, 1.5)
 
     def action(suggested: float):
@@ -280,7 +171,7 @@ def transfer(st: Stage, holder: int, duration: float) -> TaskScene:
             ph = ramped_phase(t, d, period, 0.4)
             s = s0 + (s1 - s0) * (0.5 - 0.5 * np.cos(ph))
             tip = top + s[:, None] * along + UP * (25 * np.maximum(0.0, -np.sin(ph)))[:, None]
-            return _at_tip(km, R_use, tip)
+            return at_tip(km, R_use, tip)
 
         return path, float(np.clip(suggested, 2.5, 8.0))
 
