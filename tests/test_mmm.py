@@ -66,7 +66,7 @@ def make_sequence(seed: int = 0, frames: int = 40, task: str = "Peel", fingers: 
 
 
 def assert_round_trip(seq: Sequence, back: Sequence, precision: int = 6) -> None:
-    tol = 0.5 * 10.0**-precision + 1e-9 * 2000  # the written decimals, plus float64 at 2 m
+    tol = 0.5 * 10.0**-precision + 1e-12  # the written decimals, plus float64 rounding at 2 m
     np.testing.assert_array_equal(back.times, seq.times)
     for field in ("human", "objects", "fingers", "table"):
         a, b = getattr(seq, field), getattr(back, field)
@@ -94,7 +94,7 @@ def test_round_trip_synthetic(tmp_path, task):
     seq = generate_sequence(task, seed=3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the generator's data must be expressible exactly
-        back = load_recording(write_mmm(seq, tmp_path / "rec.xml"), max_objects_per_hand=None)
+        back = load_recording(write_mmm(seq, tmp_path / "rec.xml"))
     assert_round_trip(seq, back)
 
 
@@ -256,3 +256,30 @@ def test_benchmark_reports_both_speeds(tmp_path):
     result = benchmark_parse(rec.path, repeat=1)
     assert set(result) >= {"mmm_parse_mb_per_s", "elementtree_parse_mb_per_s", "speedup"}
     assert all(v > 0 for v in result.values())
+
+
+def test_parser_reads_any_well_formed_spelling(tmp_path):
+    """Comments, CDATA, character references, single quotes and unknown sensors are all XML."""
+    text = """<?xml version='1.0'?>
+<!-- written by hand -->
+<MMM version='2.0' name='odd &amp; end'>
+  <Motion name='box' type='object'>
+    <Model path='/x/Model/Objects/box/box.xml'/>
+    <Sensors>
+      <Sensor type='Force' version='1.0'><Data><Measurement timestep='0'><F>1</F></Measurement></Data></Sensor>
+      <Sensor type='MoCapMarker' version='1.0'><Configuration/><Data>
+        <Measurement timestep='0'><MarkerPosition name='a'><![CDATA[1 2 3]]></MarkerPosition><!-- c -->
+          <MarkerPosition name='b'>4&#32;5 6</MarkerPosition></Measurement>
+        <Measurement timestep='0.5'><MarkerPosition name='b'>7 8 9</MarkerPosition></Measurement>
+      </Data></Sensor>
+    </Sensors>
+  </Motion>
+</MMM>"""
+    path = tmp_path / "odd.xml"
+    path.write_text(text)
+    doc = parse_mmm(path)
+    assert doc.name == "odd & end" and doc.segmentations is None
+    (sensor,) = doc.motions[0].sensors  # the Force sensor is skipped
+    assert sensor.names == ("a", "b") and sensor.times.tolist() == [0.0, 0.5]
+    np.testing.assert_array_equal(sensor.values[0], [[1, 2, 3], [4, 5, 6]])
+    assert np.isnan(sensor.values[1, 0]).all() and sensor.values[1, 1].tolist() == [7, 8, 9]
