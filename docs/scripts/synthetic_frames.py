@@ -5,8 +5,8 @@ Run from the repository root::
     python docs/scripts/synthetic_frames.py            # writes docs/img/synthetic_<task>.png
     python docs/scripts/synthetic_frames.py --out /tmp/frames --seed 3
 
-The frame shown is 40 % into the task's main action, seen from the front right, above the
-sideboard; arm markers are blue (left) and red (right), object markers black triangles. Object
+The frame shown is 40 % into the task's main action, seen from behind the subject's right
+shoulder; arm markers are blue (left) and red (right), object markers black triangles. Object
 meshes are posed by fitting their model markers to the recorded markers (Kabsch), so what is
 drawn is what the Sequence holds.
 """
@@ -51,16 +51,20 @@ def draw(task: str, seed: int, subject: int, path: Path) -> None:
     seq = generate_sequence(task, seed, subject=subject)
     main = np.flatnonzero((seq.actions == task).any(1))
     k = int(main[int(0.4 * len(main))]) if len(main) else seq.num_frames // 2
-    fig = plt.figure(figsize=(4.6, 4.6), dpi=100)
+    fig = plt.figure(figsize=(5.0, 5.0), dpi=100)
     ax = fig.add_subplot(projection="3d")
     origin = seq.table[k]
     human = seq.human[k] - origin
-    for a, b in seq.skeleton.bone_index:
-        ax.plot(*human[[a, b]].T, color="0.35", lw=1.0)
     arms = seq.skeleton.arm_index.numpy()
+    side_of = {int(j): side for side in (0, 1) for j in arms[side]}
+    colours_lr = ("tab:blue", "tab:red")
+    for a, b in seq.skeleton.bone_index:
+        side = side_of.get(int(b), side_of.get(int(a)))
+        colour, width = ("0.35", 1.0) if side is None else (colours_lr[side], 1.8)
+        ax.plot(*human[[a, b]].T, color=colour, lw=width)
     ax.scatter(*human.T, s=5, color="0.2", depthshade=False)
-    for side, colour in ((0, "tab:blue"), (1, "tab:red")):
-        ax.scatter(*human[arms[side]].T, s=7, color=colour, depthshade=False)
+    for side in (0, 1):
+        ax.scatter(*human[arms[side]].T, s=10, color=colours_lr[side], depthshade=False)
     colours = plt.get_cmap("tab10").colors
     for i, name in enumerate(seq.object_names):
         markers = seq.objects[k, i] - origin
@@ -71,19 +75,18 @@ def draw(task: str, seed: int, subject: int, path: Path) -> None:
         ax.add_collection3d(Poly3DCollection(tris, facecolor=colours[(i + 2) % 10], edgecolor="none",
                                              alpha=0.55 if held else 0.3))  # fmt: skip
         ax.scatter(*markers.T, s=9, color="k", marker="^", depthshade=False)
-    half = 560.0
-    centre = np.array([human[:, 0].mean(), -150.0, human[:, 2].max() + 60.0 - half])
+    half = 470.0
+    centre = np.array([human[:, 0].mean(), -200.0, human[:, 2].max() + 40.0 - half])
     lo, hi = centre - half, centre + half
     w, d, h = TABLE_SIZE
     x0, x1 = max(-w / 2, lo[0]), min(w / 2, hi[0])  # the sideboard, cut to the view
     y0, y1 = max(-d / 2, lo[1]), min(d / 2, hi[1])
     top = np.array([[x0, y0, h], [x1, y0, h], [x1, y1, h], [x0, y1, h]])
-    front = np.array([[x0, y0, h], [x1, y0, h], [x1, y0, lo[2]], [x0, y0, lo[2]]])
-    ax.add_collection3d(Poly3DCollection([top, front], facecolor="burlywood", alpha=0.2, edgecolor="0.6"))
+    ax.add_collection3d(Poly3DCollection([top], facecolor="burlywood", alpha=0.3, edgecolor="0.5"))
     for setter, a, b in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), lo, hi, strict=True):
         setter(a, b)
     ax.set_box_aspect((1, 1, 1))
-    ax.view_init(elev=22, azim=58)
+    ax.view_init(elev=22, azim=-30)
     ax.set_axis_off()
     labels = " | ".join(f"{s}: {seq.actions[k, j]}" for j, s in enumerate(("left", "right")))
     ax.set_title(f"{task}  (t = {seq.times[k]:.1f} s)\n{labels}", fontsize=9)
