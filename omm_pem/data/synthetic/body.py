@@ -157,7 +157,3 @@ class BodyMotion:
         shoulders = pivot + np.einsum("tij,mj->tmi", upper, gh) + self.sway[:, None]
         heading = rot_z(np.array(self.yaw))
         return local @ heading.T + self.root, shoulders @ heading.T + self.root
-
-    def shoulder_frame(self) -> np.ndarray:
-        """World rotation of the upper body (columns: right, forward, up), (T, 3, 3)."""
-        return rot_z(np.array(self.yaw)) @ self.upper_rotation()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...skeleton import KIT_MMM_MARKERS, Skeleton
-from ..sequence import Sequence
+from ..sequence import ObjectMesh, Sequence
 from ..vocab import KIT_OBJECT_LOOKUP_ORDER
 from .body import TRUNK_MARKERS, Body, BodyMotion
 from .config import SyntheticConfig
@@ -80,10 +80,11 @@ def generate_sequence(task: str, seed: int, config: SyntheticConfig | None = Non
         carry = None
         if plan.carry_source is not None:
             src = plan.carry_source
-            carry = moved.get(src, Pose(initial[src].R, initial[src].p).repeat(T)) @ initial[src].inv()
+            carry = moved.get(src, initial[src].repeat(T)) @ initial[src].inv()
         res = plan.evaluate(rest[side], carry, task)
+        # No tremor of its own while a hand follows an object the other hand moves (RollOut's left).
         own = np.ones(T, dtype=bool) if plan.obj < 0 else ~res.held | (scene.carrier[plan.obj] == side)
-        target = res.pose.p + cfg.tremor_mm * tremor(rng, times)[:, :3] * own[:, None]
+        target = res.pose.p + cfg.tremor_mm * tremor(rng, times) * own[:, None]
         swivel = _swivel(rng, rand, times, res.main, cfg.frame_rate)
         hint = heading @ np.array([0.3 * (2.0 * side - 1.0), -1.0, -1.0])  # elbow back, down, a bit out
         elbow, wrist, bend, axis = solve_arm(shoulders[:, side], target, body.upper_arm, body.forearm,
@@ -222,7 +223,7 @@ def _assemble(task, seed, subject, take, cfg, body, stage, scene, times, human, 
         skeleton=Skeleton.kit_mmm(fingers=cfg.fingers),
         fingers=fingers if cfg.fingers else None,
         actions=actions.astype(str),
-        object_meshes=tuple(scene.objects[i][0].mesh for i in order),
+        object_meshes=tuple(_own_mesh(scene.objects[i][0].mesh) for i in order),
         object_extents=np.stack([scene.objects[i][0].extents for i in order]),
         table=np.broadcast_to(stage.table, (T, 3)).copy(),
         contact_source="annotation",
@@ -238,3 +239,8 @@ def _assemble(task, seed, subject, take, cfg, body, stage, scene, times, human, 
             **scene.roles,
         },  # fmt: skip
     )
+
+
+def _own_mesh(mesh: ObjectMesh) -> ObjectMesh:
+    """A writable copy of a cached mesh, so a recording never shares arrays with the cache."""
+    return ObjectMesh(mesh.vertices.copy(), mesh.faces.copy())

@@ -19,7 +19,6 @@ __all__ = [
     "rot_z",
     "exp_map",
     "log_map",
-    "align",
     "smoothstep",
     "ramped_phase",
 ]
@@ -90,15 +89,6 @@ def rot_z(angle: np.ndarray | float) -> np.ndarray:
     return rotation_about(np.array([0.0, 0.0, 1.0]), angle)
 
 
-def align(v_from: np.ndarray, v_to: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """The rotation about ``axis`` that turns ``v_from`` towards ``v_to`` (both projected ⟂ axis)."""
-    axis = unit(axis)
-    a = unit(v_from - np.dot(v_from, axis) * axis)
-    b = unit(v_to - np.dot(v_to, axis) * axis)
-    angle = np.arctan2(np.dot(np.cross(a, b), axis), np.dot(a, b))
-    return rotation_about(axis, angle)
-
-
 def smoothstep(s: np.ndarray) -> np.ndarray:
     """Minimum-jerk blend 10s³ − 15s⁴ + 6s⁵ of ``s`` clipped to [0, 1]: zero speed at both ends."""
     s = np.clip(s, 0.0, 1.0)
@@ -166,8 +156,3 @@ class Pose:
         R = self.R @ exp_map(s[:, None] * rv)
         p = self.p + s[:, None] * (other.p - self.p)
         return Pose(R, p)
-
-    @staticmethod
-    def concat(poses: list[Pose]) -> Pose:
-        """Stack poses along the first axis."""
-        return Pose(np.concatenate([q.R for q in poses]), np.concatenate([q.p for q in poses]))
