@@ -18,19 +18,24 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import nn
 
 from .data.batch import Batch
+from .data.sequence import Sequence
 from .model.output import ForecastOutput
 
-__all__ = ["forecast", "predicted_contact", "write_forecast", "save_window", "load_window",
-           "NOT_CLASSIFIED", "FORECAST_FORMAT"]  # fmt: skip
+if TYPE_CHECKING:
+    from .config import ExperimentConfig
+
+__all__ = ["forecast", "forecast_recording", "forecast_window", "predicted_contact", "write_forecast",
+           "save_window", "load_window", "load_recording", "window_from_recording", "NOT_CLASSIFIED",
+           "FORECAST_FORMAT"]  # fmt: skip
 
 #: Contact value of a (frame, hand) without classification.
 NOT_CLASSIFIED = -2
@@ -227,3 +232,84 @@ def load_window(path: str | os.PathLike) -> Batch:
         return batch.validate()
     except (TypeError, ValueError) as exc:
         raise ValueError(f"window: {path} does not hold a valid window ({exc})") from exc
+
+
+# -- from files ----------------------------------------------------------------------------------
+def load_recording(path: str | os.PathLike) -> Sequence:
+    """A recording from a :class:`~omm_pem.data.Sequence` ``.npz`` or an MMM 2.0 ``.xml`` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"recording: {path} does not exist")
+    if path.suffix.lower() == ".npz":
+        return Sequence.load(path)
+    if path.suffix.lower() == ".xml":
+        from .data.kit_mocap import load_recording as load_mmm
+
+        return load_mmm(path)
+    raise ValueError(f"recording: {path} has suffix {path.suffix!r}; expected .npz (Sequence) or .xml (MMM)")
+
+
+def window_from_recording(config: ExperimentConfig, path: str | os.PathLike, start_time: float,
+                          side: str | int) -> Batch:  # fmt: skip
+    """The window of ``config.data.window`` that starts ``start_time`` seconds into a recording.
+
+    Args:
+        config (ExperimentConfig): the run's config (windowing, BPS, classes).
+        path (str | PathLike): ``.npz`` Sequence or MMM ``.xml``.
+        start_time (float): seconds from the recording's first frame to the window's first observed
+            frame; rounded to the nearest frame at ``data.window.rate``.
+        side (str | int): the arm to mask, ``"left"``/``0`` or ``"right"``/``1``.
+
+    Returns:
+        Batch: one window, without distractors (a single recording has no donors).
+    """
+    from .data.dataset import WindowDataset, collate_windows
+
+    names = {"left": 0, "right": 1, 0: 0, 1: 1}
+    if isinstance(side, bool) or side not in names:
+        raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
+    window = config.data.window
+    # every frame a start, only the requested side masked, no donors to draw distractors from
+    window = replace(window, side=("left", "right")[names[side]], max_distractors=0, stride_s=1.0 / window.rate)
+    sequence = load_recording(path)
+    dataset = WindowDataset([sequence], window, train=False, seed=config.train.seed)
+    frame = int(round(float(start_time) * window.rate))
+    rows = np.flatnonzero(dataset.windows[:, 1] == frame)
+    if rows.size == 0:
+        last = (sequence.duration * window.rate - window.length + 1) / window.rate
+        raise ValueError(
+            f"start_time: no usable window of {window.length} frames starts at {start_time} s in {path} "
+            f"(starts lie in [0, {max(last, 0):.1f}] s; windows where the masked hand touches two objects "
+            "are skipped)"
+        )
+    return collate_windows([dataset[int(rows[0])]])
+
+
+def _write(model: nn.Module, config: ExperimentConfig, batch: Batch, out, meta: dict) -> dict[str, Path]:
+    result = forecast(model, batch.to(next(model.parameters()).device), rate=config.data.window.rate)
+    return write_forecast(result, out, meta={**meta, "model_name": config.model_name, "modules": config.modules})
+
+
+def forecast_recording(checkpoint: str | os.PathLike, path: str | os.PathLike, start_time: float,
+                       side: str | int, out: str | os.PathLike) -> dict[str, Path]:  # fmt: skip
+    """Forecast from the window of a recording that starts at ``start_time`` with ``side`` masked.
+
+    Returns:
+        dict[str, Path]: the written ``.npz`` and ``.json`` (see :func:`write_forecast`).
+    """
+    from .checkpoint import load_checkpoint
+
+    model, config, _ = load_checkpoint(checkpoint)
+    batch = window_from_recording(config, path, start_time, side)
+    meta = {"checkpoint": str(checkpoint), "recording": str(path), "start_time": float(start_time)}
+    return _write(model, config, batch, out, meta)
+
+
+def forecast_window(checkpoint: str | os.PathLike, window_npz: str | os.PathLike,
+                    out: str | os.PathLike) -> dict[str, Path]:  # fmt: skip
+    """Forecast from a window saved by :func:`save_window`."""
+    from .checkpoint import load_checkpoint
+
+    batch = load_window(window_npz)
+    model, config, _ = load_checkpoint(checkpoint)
+    return _write(model, config, batch, out, {"checkpoint": str(checkpoint), "window": str(window_npz)})

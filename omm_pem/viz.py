@@ -3,11 +3,11 @@
 Each GIF frame is one time step of the window: the T1 observed frames first (the prediction panel
 shows the reconstruction of the bimanual past, eqs. 1–8), then the T2 forecast frames (eqs. 9–17),
 so a GIF of a window has exactly T1 + T2 frames. The two 3-D panels draw the skeleton's bones
-(``Skeleton.bones``) with the masked arm highlighted and each real object's markers in a colour of
-its own. Below them, as in the paper's Fig. 3, one bar per hand and source (true, predicted) shows
-the object in contact at every step, in the object's colour or grey for "no contact"; white marks a
-step that was not classified (the observed hand during reconstruction, or a model without the PEM).
-A vertical line follows the current step.
+(``Skeleton.bones``) with the masked arm highlighted and each real object's markers, joined in an
+outline, in a colour of its own. Below them, as in the paper's Fig. 3, one bar per hand and source
+(true, predicted) shows the object in contact at every step, in the object's colour or grey for "no
+contact"; white marks a step that was not classified (the observed hand during reconstruction, or a
+model without the PEM). A vertical line follows the current step.
 
 Speed: one figure is built once and its artists are updated per frame, so 30 frames render in a few
 seconds on a laptop CPU. matplotlib and Pillow are imported inside :func:`render_gif`.
@@ -198,8 +198,8 @@ def render_gif(
         ax.add_collection(body)
         ax.add_collection(arm)
         (joints,) = ax.plot(*([[]] * D), linestyle="", marker="o", markersize=1.5, color=_BODY_COLOUR)
-        markers = [ax.plot(*([[]] * D), linestyle="", marker="o", markersize=4, color=colours[i])[0]
-                   for i in range(n)]  # fmt: skip
+        markers = [ax.plot(*([[]] * D), linestyle="-", linewidth=1.5, marker="o", markersize=3.5,
+                           color=colours[i])[0] for i in range(n)]  # fmt: skip
         panels.append((key, ax, body, arm, joints, markers, label))
 
     bars = fig.add_subplot(grid[1, :])
@@ -225,12 +225,15 @@ def render_gif(
             joints.set_data_3d(*pose.T) if D == 3 else joints.set_data(*pose.T)
             for i, line in enumerate(markers):
                 points = tracks[f"{key}_objects"][t, i]  # (K, D)
+                points = np.concatenate([points, points[:1]])  # a closed outline through the markers
                 line.set_data_3d(*points.T) if D == 3 else line.set_data(*points.T)
             ax.set_title(f"{label}: {stage}, frame {t - T1 + 1:+d}", fontsize=8)
         cursor.set_xdata([t, t])
         canvas.draw()
         rgb = Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3])
-        images.append(rgb.quantize(colors=64, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE))
+        # one palette for all frames, from the first: colours stay put and distinct (orange is not red)
+        palette = images[0] if images else rgb.quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+        images.append(rgb.quantize(palette=palette, dither=Image.Dither.NONE))
     return _save_gif(images, Path(path), fps)
 
 

@@ -1,0 +1,253 @@
+"""What each ``omm-pem`` subcommand does, given its parsed arguments (the parser is in :mod:`.cli`).
+
+Each function returns the exit status and raises ``ValueError`` (``ConfigError``,
+``CheckpointError``, ...) or ``FileNotFoundError`` for bad input; :func:`omm_pem.cli.main` turns
+those into one line on stderr. Every file is written atomically by the library function that owns
+it, and inputs are checked before the first write, so a failing command leaves earlier output as it
+was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from .cli import resolve_config
+
+__all__ = ["COMMANDS", "minimal_bench"]
+
+
+def _checkpoint_config(args: argparse.Namespace):
+    """Model and config of ``args.checkpoint``; ``--set`` changes the config (not the weights)."""
+    from .checkpoint import load_checkpoint
+    from .config import ConfigError, apply_overrides
+
+    if args.preset or args.config:
+        raise ConfigError(f"--preset/--config: '{args.command}' uses the checkpoint's config; change it with --set")
+    model, config, _ = load_checkpoint(args.checkpoint)
+    return model, apply_overrides(config, args.set)
+
+
+# -- synth -------------------------------------------------------------------------------------
+def synth(args: argparse.Namespace) -> int:
+    from .config import ConfigError
+    from .data import synthetic
+
+    config = resolve_config(args)
+    data = config.data
+    if data.source != "synthetic":
+        raise ConfigError(f"data.source: synth writes the synthetic set, got source {data.source!r}")
+    kwargs = {"subjects": data.subjects, "takes": data.takes, "seed": data.seed}
+    if data.tasks is not None:
+        kwargs["tasks"] = data.tasks
+    if data.frame_rate is not None:
+        kwargs["config"] = synthetic.SyntheticConfig(frame_rate=data.frame_rate)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out: {out} exists and is not a folder")
+    sequences = synthetic.generate_dataset(**kwargs)
+    targets = [out / _relative_path(seq, args.format) for seq in sequences]
+    existing = [p for p in targets if p.exists()]
+    if existing and not args.overwrite:
+        raise ValueError(f"--out: {existing[0]} (and {len(existing) - 1} more) already exist; "
+                         "use --overwrite or another folder")  # fmt: skip
+    if args.format == "mmm":
+        from .data.mmm_writer import write_mmm
+
+        for seq, path in zip(sequences, targets, strict=True):
+            write_mmm(seq, path)
+    else:
+        for seq, path in zip(sequences, targets, strict=True):
+            seq.save(path)
+    frames = sum(seq.num_frames for seq in sequences)
+    print(f"wrote {len(sequences)} recordings ({frames} frames, format {args.format}) to {out}")
+    return 0
+
+
+def _relative_path(seq, fmt: str) -> Path:
+    """npz: ``<task>/subject_<s>/take_<k>.npz``; mmm: the KIT layout ``<task>/files_motions_<s>/<task>_<k>.xml``."""
+    if fmt == "npz":
+        return Path(*seq.name.split("/")).with_suffix(".npz")
+    task, subject, take = seq.meta["task"], int(seq.meta["subject"]), int(seq.meta["take"])
+    return Path(task, f"files_motions_{subject}", f"{task}_{take:02d}.xml")
+
+
+# -- train -------------------------------------------------------------------------------------
+def train(args: argparse.Namespace) -> int:
+    from .config import apply_overrides
+    from .train import train as run_training
+
+    config = resolve_config(args)
+    if args.out:
+        config = apply_overrides(config, [f"train.out_dir={args.out}"])
+    result = run_training(config, resume=args.resume, progress=not args.no_progress)
+    last = result.history[-1] if result.history else {}
+    print(f"trained {len(result.history)} epochs; validation loss {last.get('val/total', float('nan')):.4g}")
+    print(f"best checkpoint: {result.best_checkpoint}\nlast checkpoint: {result.last_checkpoint}")
+    return 0
+
+
+# -- evaluate ----------------------------------------------------------------------------------
+def evaluate(args: argparse.Namespace) -> int:
+    from .config import ConfigError
+    from .data.dataset import make_loader
+    from .data.sources import build_datasets
+    from .evaluate import evaluate as run_evaluation
+    from .evaluate import write_results
+    from .pipeline import results_table
+
+    model, config = _checkpoint_config(args)
+    split = getattr(build_datasets(config), args.split)
+    if split is None:
+        raise ConfigError(f"--split: the config has no {args.split} split; set data.{args.split}_takes")
+    rows = tuple(args.rows or config.eval.rows)
+    loader = make_loader(split, config.eval.batch_size)
+    skeleton = split.prepared[0].skeleton
+    results = run_evaluation(model, loader, rows=rows, skeleton=skeleton, units=config.eval.units,
+                             visible_object=config.eval.visible_object, progress=sys.stderr.isatty())  # fmt: skip
+    out = Path(args.out) if args.out else _run_folder(args.checkpoint)
+    written = write_results(results, out, config=config, merge=args.merge)
+    print(results_table(written["markdown"]))
+    print(f"wrote {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
+def _run_folder(checkpoint: str) -> Path:
+    path = Path(checkpoint)
+    return path if path.is_dir() else path.parent
+
+
+# -- forecast and visualize --------------------------------------------------------------------
+def _input_window(args: argparse.Namespace, config):
+    from .forecast import load_window, window_from_recording
+
+    if (args.recording is None) == (args.window is None):
+        raise ValueError("input: give exactly one of --recording FILE or --window FILE")
+    if args.window is not None:
+        return load_window(args.window)
+    return window_from_recording(config, args.recording, args.start, args.side)
+
+
+def forecast(args: argparse.Namespace) -> int:
+    from .forecast import forecast as run_forecast
+    from .forecast import save_window, write_forecast
+
+    model, config = _checkpoint_config(args)
+    batch = _input_window(args, config)
+    result = run_forecast(model, batch, rate=config.data.window.rate)
+    source = {"recording": args.recording, "start_time": args.start, "side": args.side} if args.recording \
+        else {"window": args.window}  # fmt: skip
+    paths = write_forecast(result, args.out, meta={"checkpoint": str(args.checkpoint), **source})
+    if args.save_window:
+        paths["window"] = save_window(batch, args.save_window)
+    contact = result["contact_name"][0, batch.observed_steps :]
+    print(f"forecast {contact.shape[0]} frames; contact at the last frame: left {contact[-1, 0] or '-'}, "
+          f"right {contact[-1, 1] or '-'}")  # fmt: skip
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def visualize(args: argparse.Namespace) -> int:
+    from .data.dataset import collate_windows
+    from .data.sources import build_datasets
+    from .viz import render_gif
+
+    model, config = _checkpoint_config(args)
+    if args.index is not None:
+        if args.recording is not None or args.window is not None:
+            raise ValueError("--index: give either --index or one of --recording/--window")
+        val = build_datasets(config).val
+        if not 0 <= args.index < len(val):
+            raise ValueError(f"--index: expected a validation window in [0, {len(val)}), got {args.index}")
+        batch, skeleton = collate_windows([val[args.index]]), val.prepared[0].skeleton
+    else:
+        batch = _input_window(args, config)
+        skeleton = None
+    if not str(args.out).lower().endswith(".gif"):
+        raise ValueError(f"--out: expected a .gif file, got {args.out}")
+    with torch.no_grad():
+        output = model.eval()(batch)
+    meta = batch.meta[0] if batch.meta else {}
+    title = f"{meta.get('sequence', 'window')}  start {meta.get('start', 0):.1f} s, {meta.get('side', '')} arm masked"
+    path = render_gif(batch, output, args.out, fps=args.fps, skeleton=skeleton, title=title)
+    print(f"wrote {path} ({batch.observed_steps + batch.future_steps} frames)")
+    return 0
+
+
+# -- bench -------------------------------------------------------------------------------------
+def bench(args: argparse.Namespace) -> int:
+    try:
+        from . import bench as full
+    except ImportError:
+        full = None
+    if full is not None and hasattr(full, "run_from_args"):
+        return int(full.run_from_args(args))
+    result = minimal_bench(resolve_config(args), args.batch_size, args.repeats)
+    print(", ".join(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}" for k, v in result.items()))
+    return 0
+
+
+def minimal_bench(config, batch_size: int = 32, repeats: int = 5) -> dict[str, float | int]:
+    """Median seconds of inference at batch 1 and of a training step, on random windows.
+
+    A stand-in for :mod:`omm_pem.bench`; sizes are the config's (the KIT MoCap sizes by default).
+    """
+    import statistics
+
+    from .data.random_batch import random_batch
+    from .losses import ForecastLoss
+    from .model.registry import build_model
+
+    m = config.model
+    torch.manual_seed(0)
+    model = build_model(config)
+    sizes = dict(num_joints=m.num_joints, dims=m.dims, fingers=m.fingers, num_objects=m.num_objects,
+                 markers=m.markers, num_classes=m.num_classes, bps_size=m.bps_size, observed=m.observed,
+                 future=m.future, arm_index=torch.tensor(m.arm_index))  # fmt: skip
+    loss_fn = ForecastLoss(torch.tensor(m.arm_index))
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def timed(fn) -> float:
+        fn()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return statistics.median(times)
+
+    one, many = random_batch(1, **sizes), random_batch(batch_size, **sizes, seed=1)
+
+    def infer() -> None:
+        with torch.no_grad():
+            model.eval()(one)
+
+    def step() -> None:
+        model.train()
+        optimizer.zero_grad()
+        loss_fn(model(many), many)["total"].backward()
+        optimizer.step()
+
+    return {"parameters": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(),
+            "infer_b1_s": timed(infer), f"train_step_b{batch_size}_s": timed(step)}  # fmt: skip
+
+
+# -- run ---------------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    from .config import ConfigError
+    from .pipeline import run_main_job
+
+
+    if args.config:
+        raise ConfigError("--config: 'run' starts from a preset (--preset quick|tiny|paper); change it with --set")
+    run_main_job(args.out, preset=args.preset or "quick", seed=args.seed, device=args.device,
+                 resume=args.resume, overrides=args.set)
+    return 0
+
+
+COMMANDS = {"synth": synth, "train": train, "evaluate": evaluate, "forecast": forecast, "visualize": visualize,
+            "bench": bench, "run": run}  # fmt: skip

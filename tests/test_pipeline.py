@@ -1,0 +1,88 @@
+"""The main job end to end at the tiny preset: both models, the three rows, the files, the GIF."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from omm_pem.config import ConfigError
+from omm_pem.pipeline import ROWS, machine_info, pick_window, run_main_job
+
+#: Two tasks (so that windows get distractors), windows every second, one epoch.
+SMALL = ["data.tasks=[Cut, Pour]", "data.window.stride_s=1.0", "train.epochs=1"]
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    out = tmp_path_factory.mktemp("job") / "tiny"
+    return run_main_job(out, preset="tiny", seed=1, device="cpu", overrides=SMALL, progress=False)
+
+
+def test_job_writes_every_file(job):
+    names = {p.name for p in job.iterdir()}
+    assert {"results.json", "results.md", "results.csv", "summary.txt", "forecast.gif",
+            "forecast_ablation.gif", "ours", "ablation"} <= names  # fmt: skip
+    assert {"best.pt", "last.pt", "config.yaml"} <= {p.name for p in (job / "ours").iterdir()}
+
+
+def test_results_have_the_three_rows_and_the_run(job):
+    data = json.loads((job / "results.json").read_text())
+    assert list(data["rows"]) == list(ROWS)
+    ours, ablation, gt = (data["rows"][r] for r in ROWS)
+    assert ablation["0:2"]["accuracy"] is None  # no contact classifier without the PEM
+    assert gt["-1:0"]["accuracy"] == gt["0:2"]["accuracy"] == 100.0
+    assert ours["0:2"]["distractor_count"] > 0 and ours["0:2"]["contact_count"] > 0
+    run = data["config"]["run"]
+    assert run["preset"] == "tiny" and run["seed"] == 1 and run["machine"]["nproc"] >= 1
+    assert set(run["timings_s"]) >= {"data_s", "train_ours_s", "train_ablation_s", "evaluate_s", "total_s"}
+    assert run["parameters"]["ours"] > run["parameters"]["w/o OMM+PEM"]
+    experiments = data["config"]["experiments"]
+    assert experiments["ours"]["modules"] == "omm+pem" and experiments["w/o OMM+PEM"]["modules"] == "none"
+    assert experiments["ours"]["data"]["seed"] == experiments["ours"]["train"]["seed"] == 1
+    assert "| w/ GT |" in (job / "summary.txt").read_text()
+
+
+def test_gif_frames(job):
+    from PIL import Image
+
+    for name in ("forecast.gif", "forecast_ablation.gif"):
+        with Image.open(job / name) as gif:
+            assert gif.n_frames == 4 + 4
+
+
+def test_rerun_refuses_and_keeps_the_results(job):
+    before = (job / "results.json").read_bytes()
+    with pytest.raises(ConfigError, match="already holds a job"):
+        run_main_job(job, preset="tiny", overrides=SMALL, progress=False)
+    assert (job / "results.json").read_bytes() == before
+
+
+def test_bad_preset():
+    with pytest.raises(ConfigError, match="quick"):
+        run_main_job("unused", preset="quik")
+
+
+class _Windows:
+    """The parts of a WindowDataset that :func:`pick_window` reads."""
+
+    class config:
+        length, observed = 4, 2
+
+    def __init__(self, contacts):
+        self.prepared = [type("P", (), {"contact": np.array(c)})() for c in contacts]
+        self.windows = np.array([[i, 0] for i in range(len(contacts))])
+
+
+def test_pick_window_prefers_a_held_object_in_the_future():
+    free = [[-1, -1]] * 4
+    held_right = [[-1, -1], [-1, -1], [-1, 0], [-1, 0]]
+    index = pick_window(_Windows([free, held_right]))
+    assert index == 2 * 1 + 1  # window 1, right arm masked
+
+
+def test_machine_info_is_plain():
+    info = machine_info()
+    assert isinstance(info["cpu"], str) and info["torch_threads"] >= 1
+    json.dumps(info)
