@@ -115,9 +115,8 @@ class ForecastLoss(nn.Module):
         lambda1 (float): weight of the pose terms (human, object, refined). Default 1e-2.
         lambda2 (float): weight of the classification terms (motion, contact). Default 1e-1.
 
-    Returns:
-        ``forward`` returns a dict: ``total`` and, per stage prefix ``reconstruction/`` and
-        ``forecast/``, each unweighted term.
+    ``forward(output, batch)`` returns a dict: ``total`` and, per stage prefix
+    ``reconstruction/`` and ``forecast/``, each unweighted term.
 
     Example:
         >>> from omm_pem import Skeleton
