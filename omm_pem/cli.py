@@ -88,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="result rows, e.g. ours 'w/ GT' (default eval.rows); 'w/ GT' uses ground-truth labels")
     p.add_argument("--out", metavar="DIR", help="folder for the results (default: the checkpoint's folder)")
     p.add_argument("--merge", action="store_true", help="add the rows to an existing results.json in --out")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda (default auto)")
 
     p = command("forecast", "forecast from a recording or a saved window; writes OUT.npz and OUT.json")
     _checkpoint_arg(p)

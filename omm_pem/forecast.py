@@ -165,7 +165,8 @@ def write_forecast(result: dict[str, np.ndarray], out: str | os.PathLike, meta: 
     Args:
         result (dict): from :func:`forecast`.
         out (str | PathLike): path without suffix (a ``.npz`` or ``.json`` suffix is dropped).
-        meta (dict | None): JSON-serialisable facts to record (checkpoint, recording, ...).
+        meta (dict | None): JSON-serialisable facts to record under ``"source"`` (checkpoint,
+            recording, ...).
 
     Returns:
         dict[str, Path]: ``{"npz": ..., "json": ...}``.
@@ -174,7 +175,7 @@ def write_forecast(result: dict[str, np.ndarray], out: str | os.PathLike, meta: 
     if out.suffix in (".npz", ".json"):
         out = out.with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
-    header = {"format": FORECAST_FORMAT, "units": "mm", "frame": "table-centred", **(meta or {})}
+    header = {"format": FORECAST_FORMAT, "units": "mm", "frame": "table-centred", "source": dict(meta or {})}
     text = json.dumps({**header, **{k: _json_value(np.asarray(v)) for k, v in result.items()}},
                       allow_nan=False) + "\n"  # fmt: skip
     paths = {"npz": out.with_name(out.name + ".npz"), "json": out.with_name(out.name + ".json")}

@@ -2,8 +2,8 @@
 
 :func:`run_main_job` (``omm-pem run --preset quick --out runs/quick``) does, with one preset:
 
-1. build the synthetic dataset (takes 0–1 train, take 2 validation; each validation window masked
-   once per arm);
+1. generate the synthetic dataset into ``<out>/data`` (Sequence ``.npz`` files; takes 0–1 train,
+   take 2 validation; each validation window masked once per arm), which every later step reads;
 2. train the reference model (``modules="omm+pem"``) into ``<out>/ours`` and the paper's "w/o OMM
    + PEM" ablation (``modules="none"``) into ``<out>/ablation``;
 3. evaluate both best checkpoints on the validation split in the three columns, plus the "w/ GT"
@@ -130,6 +130,7 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     machine, timings = machine_info(), {}
 
     tick = time.perf_counter()
+    base = _write_dataset(base, out / "data", resume)
     splits = build_datasets(base)
     skeleton = splits.val.prepared[0].skeleton
     data = {"recordings": {k: len(getattr(splits, k).prepared) for k in ("train", "val")},
@@ -185,6 +186,24 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     print(f"wrote {out} (results.json, results.md, results.csv, forecast.gif, summary.txt) in "
           f"{timings['total_s'] / 60:.1f} min")  # fmt: skip
     return out
+
+
+def _write_dataset(config, folder: Path, resume: bool):
+    """Generate the synthetic recordings once into ``folder`` (``.npz``) and read them from there.
+
+    Both trainings and the evaluation then see the very same recordings, and a resumed job reuses
+    them; the take split is the synthetic source's (``sources.DEFAULT_TAKES``).
+    """
+    from .config import apply_overrides
+    from .data.sources import load_sequences
+
+    if not (resume and any(folder.rglob("*.npz"))):
+        recordings = {}
+        for split in load_sequences(config).values():
+            recordings.update({seq.name: seq for seq in split or []})
+        for name, seq in recordings.items():
+            seq.save(folder / Path(*name.split("/")).with_suffix(".npz"))
+    return apply_overrides(config, ["data.source=npz", f"data.root={folder}"])
 
 
 def _cpu(output):

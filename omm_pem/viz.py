@@ -129,7 +129,8 @@ def render_gif(
         path (str | PathLike): the ``.gif`` to write, atomically (temporary file, then rename).
         index (int): which window of the batch.
         fps (int): frames per second of the animation.
-        skeleton (Skeleton | None): gives the bones and arms; the KIT MMM body when J = 53.
+        skeleton (Skeleton | None): gives the bones and arms; by default the KIT MMM body when
+            J = 53 and the bimacs body when J = 15.
         object_names (list[str] | None): legend names of the real objects; from
             ``batch.meta[index]["object_names"]`` when omitted.
         title (str | None): a line above the panels.
@@ -151,10 +152,11 @@ def render_gif(
     if fps < 1:
         raise ValueError(f"fps: expected a positive integer, got {fps!r}")
     J, D = batch.human.shape[-2:]
-    if skeleton is None:
-        if J != Skeleton.kit_mmm().num_joints:
-            raise ValueError(f"skeleton: required for a body of {J} joints (the default is KIT MMM, 53)")
-        skeleton = Skeleton.kit_mmm()
+    if skeleton is None:  # the preset with this many joints: KIT MMM (53) or bimacs (15)
+        presets = {53: Skeleton.kit_mmm, 15: lambda: Skeleton.bimacs(dims=D)}
+        if J not in presets:
+            raise ValueError(f"skeleton: required for a body of {J} joints (presets: KIT MMM 53, bimacs 15)")
+        skeleton = presets[J]()
     if skeleton.num_joints != J:
         raise ValueError(f"skeleton: {skeleton.name!r} has {skeleton.num_joints} joints, the batch {J}")
     tracks = window_tracks(batch, output, index)

@@ -105,7 +105,7 @@ def test_forecast_from_a_recording_and_from_a_saved_window(workspace, tmp_path, 
                        "--side", "left", "--out", tmp_path / "fc", "--save-window", tmp_path / "w.npz")  # fmt: skip
     assert code == 0 and "wrote" in out
     data = json.loads((tmp_path / "fc.json").read_text())
-    assert data["recording"] == str(recording) and data["side"] == [0]
+    assert data["source"]["recording"] == str(recording) and data["side"] == [0]
     assert np.array(data["human"]).shape == (1, 8, 53, 3)
     assert np.array(data["contact"]).shape == (1, 8, 2)
     with np.load(tmp_path / "fc.npz") as z:

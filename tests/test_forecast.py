@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from omm_pem.data.random_batch import random_batch
+from omm_pem.data.sequence import Sequence
 from omm_pem.forecast import NOT_CLASSIFIED, forecast, load_window, save_window, write_forecast
 from omm_pem.model import BimanualForecaster, ForecasterConfig
 
@@ -75,7 +76,7 @@ def test_write_forecast_npz_and_json(tmp_path, batch):
     paths = write_forecast(result, tmp_path / "sub" / "fc.json", meta={"checkpoint": "x.pt"})
     assert sorted(p.name for p in paths.values()) == ["fc.json", "fc.npz"]
     data = json.loads(paths["json"].read_text())
-    assert data["format"] == "omm-pem-forecast/1" and data["checkpoint"] == "x.pt" and data["units"] == "mm"
+    assert data["format"] == "omm-pem-forecast/1" and data["source"]["checkpoint"] == "x.pt" and data["units"] == "mm"
     assert data["alpha"][0][0][0] is None  # NaN becomes null: strict JSON
     np.testing.assert_allclose(np.array(data["human"]), result["human"], atol=6e-4)
     with np.load(paths["npz"]) as z:
@@ -105,3 +106,36 @@ def test_bad_window_files(tmp_path):
     np.savez(other, header=np.array(json.dumps({"format": "something"})))
     with pytest.raises(ValueError, match="format"):
         load_window(other)
+
+
+def test_forecast_recording_and_window_from_a_checkpoint(tmp_path):
+    from omm_pem.checkpoint import save_checkpoint
+    from omm_pem.config import apply_overrides, preset
+    from omm_pem.data.dataset import WindowDataset
+    from omm_pem.data.sources import fit_model_config
+    from omm_pem.data.synthetic import generate_sequence
+    from omm_pem.forecast import forecast_recording, forecast_window, window_from_recording
+    from omm_pem.model.registry import build_model
+
+    recording = generate_sequence("Cut", seed=3, subject=0, take=0).save(tmp_path / "rec.npz")
+    config = apply_overrides(preset("tiny"), ["data.window.max_distractors=0"])
+    config = fit_model_config(config, WindowDataset([Sequence.load(recording)], config.data.window, train=False))
+    torch.manual_seed(0)
+    model = build_model(config)
+    ckpt = save_checkpoint({"model": model.state_dict(), "config": config.to_dict(), "epoch": 0, "step": 0},
+                           tmp_path / "model.pt")  # fmt: skip
+    paths = forecast_recording(ckpt, recording, 2.0, "right", tmp_path / "a")
+    data = json.loads(paths["json"].read_text())
+    assert data["source"]["recording"] == str(recording) and data["source"]["start_time"] == 2.0 and data["side"] == [1]
+    window = window_from_recording(config, recording, 2.0, "right")
+    assert window.meta[0]["start_frame"] == 20 and int(window.side[0]) == 1
+    paths = forecast_window(ckpt, save_window(window, tmp_path / "w.npz"), tmp_path / "b")
+    with np.load(tmp_path / "a.npz") as a, np.load(paths["npz"]) as b:
+        np.testing.assert_allclose(a["human"], b["human"], atol=1e-4)
+        np.testing.assert_allclose(a["objects_world"], b["objects_world"], atol=1e-4)
+    with pytest.raises(ValueError, match="side"):
+        window_from_recording(config, recording, 2.0, "up")
+    with pytest.raises(ValueError, match="start_time"):
+        window_from_recording(config, recording, 1e4, "left")
+    with pytest.raises(ValueError, match="suffix"):
+        window_from_recording(config, paths["json"], 0.0, "left")
