@@ -58,6 +58,7 @@ class DataConfig:
         train_takes, val_takes, test_takes (tuple[int, ...] | None): take indices of each split.
             None: the source's default (takes 0, 1 train and 2 validation, as the authors split
             KIT MoCap (``data_formats.md`` A.10.12); the KIT RGBD loader's own split), no test.
+        cache_dir (str | None): where the KIT MoCap loader caches parsed recordings (None: off).
         window (WindowConfig): windowing; validation and test windows mask both sides.
     """
 
@@ -71,6 +72,7 @@ class DataConfig:
     train_takes: tuple[int, ...] | None = None
     val_takes: tuple[int, ...] | None = None
     test_takes: tuple[int, ...] | None = None
+    cache_dir: str | None = None
     window: WindowConfig = field(default_factory=WindowConfig)
 
     def __post_init__(self) -> None:

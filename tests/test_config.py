@@ -182,3 +182,25 @@ def test_missing_or_empty_data_folders_are_clear(tmp_path: Path) -> None:
         build_datasets(apply_overrides(base, [f"data.root={folder}"]))
     with pytest.raises(ConfigError, match="kit_mocap"):
         build_datasets(apply_overrides(base, ["data.source=kit_mocap", f"data.root={tmp_path / 'nope'}"]))
+
+
+def test_synthetic_and_kit_mocap_sources_split_alike(tmp_path: Path) -> None:
+    import warnings
+
+    from omm_pem.data.mmm_writer import write_mmm
+    from omm_pem.data.synthetic import generate_dataset
+
+    config = apply_overrides(preset("tiny"), ["data.tasks=[Stir]"])
+    synthetic = build_datasets(config)
+    assert [p.name for p in synthetic.train.prepared] == ["Stir/subject_0/take_0", "Stir/subject_0/take_1"]
+    assert [p.name for p in synthetic.val.prepared] == ["Stir/subject_0/take_2"]
+    with warnings.catch_warnings():  # the writer warns where annotations cannot round-trip
+        warnings.simplefilter("ignore")
+        for seq in generate_dataset(tasks=("Stir",), subjects=1, takes=3):
+            write_mmm(seq, tmp_path / "Stir" / "files_motions_1" / f"take_{seq.meta['take']:02d}.xml")
+    kit = apply_overrides(config, ["data.source=kit_mocap", f"data.root={tmp_path}"])
+    splits = build_datasets(kit)
+    assert [p.name[-2:] for p in splits.train.prepared] == ["00", "01"] and len(splits.train) == len(synthetic.train)
+    assert [p.name[-2:] for p in splits.val.prepared] == ["02"] and splits.test is None
+    swapped = build_datasets(apply_overrides(kit, ["data.train_takes=[2]", "data.val_takes=[0, 1]"]))
+    assert [p.name[-2:] for p in swapped.val.prepared] == ["00", "01"]

@@ -13,6 +13,7 @@ from .mmm import MMMFormatError, parse_mmm
 from .mmm_writer import write_mmm
 from .resample import resample
 from .sequence import CONTACT_SOURCES, ObjectMesh, Sequence
+from .sources import DatasetSplits, build_datasets, fit_model_config
 from .synthetic import SyntheticConfig, benchmark_generation, generate_dataset, generate_sequence
 from .windows import WindowConfig, centre, uncentre
 
@@ -23,4 +24,5 @@ __all__ = [
     "resample", "centre", "uncentre", "benchmark_windowing",
     "load_kit_mocap", "load_kit_mocap_recording", "MMMFormatError", "parse_mmm", "write_mmm",
     "SyntheticConfig", "generate_sequence", "generate_dataset", "benchmark_generation",
+    "DatasetSplits", "build_datasets", "fit_model_config",
 ]

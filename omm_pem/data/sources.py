@@ -43,9 +43,12 @@ def _error(message: str) -> ValueError:
 
 
 def _take(sequence: Sequence) -> int:
-    """A recording's take index: ``meta["take"]``, else ``take_<k>`` in its name."""
-    if "take" in sequence.meta:
-        return int(sequence.meta["take"])
+    """A recording's take index: ``meta["take_index"]`` (KIT MoCap), an integer ``meta["take"]``
+    (synthetic, KIT RGBD), else ``take_<k>`` in its name."""
+    for key in ("take_index", "take"):
+        value = sequence.meta.get(key)
+        if isinstance(value, int) or (isinstance(value, str) and value.isdigit()):
+            return int(value)
     found = _TAKE_IN_NAME.findall(sequence.name)
     if not found:
         raise _error(f"Sequence {sequence.name!r}: no take index (meta['take'] or 'take_<k>' in the name)")
@@ -80,16 +83,10 @@ def load_sequences(config: ExperimentConfig) -> dict[str, list[Sequence] | None]
     chosen = {split: getattr(data, f"{split}_takes") for split in ("train", "val", "test")}
     if data.source in ("kit_mocap", "kit_rgbd"):
         root = _root(config)
-        if data.source == "kit_mocap":
-            from .kit_mocap import load_dataset
-        else:
-            from .kit_rgbd import load_dataset
         result: dict[str, list[Sequence] | None] = {"test": None}
         for split, takes in chosen.items():
-            if takes is not None:
-                result[split] = list(load_dataset(root, "all", takes=takes).sequences)
-            elif split != "test":  # the loader's own split
-                result[split] = list(load_dataset(root, split).sequences)
+            if takes is not None or split != "test":  # None: the loader's own split
+                result[split] = list(_kit(config, root, split, takes).sequences)
         return result
     if data.source == "synthetic":
         try:
@@ -108,6 +105,20 @@ def load_sequences(config: ExperimentConfig) -> dict[str, list[Sequence] | None]
         takes = takes if takes is not None else DEFAULT_TAKES[split]
         result[split] = None if takes is None else _by_takes(sequences, takes, split, where)
     return result
+
+
+def _kit(config: ExperimentConfig, root: Path, split: str, takes: tuple[int, ...] | None):
+    """One split from the KIT MoCap or KIT RGBD loader (their ``takes`` arguments differ)."""
+    if config.data.source == "kit_mocap":
+        from .kit_mocap import load_dataset
+
+        options = {} if config.data.cache_dir is None else {"cache_dir": config.data.cache_dir}
+        if takes is None:
+            return load_dataset(root, split, **options)
+        return load_dataset(root, split, takes={split: takes}, **options)
+    from .kit_rgbd import load_dataset
+
+    return load_dataset(root, split) if takes is None else load_dataset(root, "all", takes=takes)
 
 
 def _synthetic(config: ExperimentConfig, module) -> list[Sequence]:
