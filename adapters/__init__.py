@@ -15,11 +15,11 @@ from torch import nn
 
 from omm_pem.model.config import ForecasterConfig
 
-from .base import Backbone, BackboneError, BackboneOutput, check_backbone
+from .base import Backbone, BackboneError, BackboneOutput, attach_loss, check_backbone
 from .cahmp import CAHMP
 from .mod import Mod
 from .mtgcn import MTGCN
-from .wrap import MODULE_CHOICES, AdaptedForecaster, attach_loss, wrap
+from .wrap import MODULE_CHOICES, AdaptedForecaster, wrap
 
 __all__ = [
     "Backbone",

@@ -31,7 +31,7 @@ name what is missing or mis-shaped.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -40,8 +40,12 @@ from torch import nn
 from omm_pem.data.batch import Batch
 from omm_pem.data.random_batch import random_batch
 from omm_pem.model.config import ForecasterConfig
+from omm_pem.model.output import StageOutput
 
-__all__ = ["Backbone", "BackboneOutput", "BackboneError", "check_backbone", "check_output"]
+__all__ = ["Backbone", "BackboneOutput", "BackboneError", "check_backbone", "check_output", "attach_loss",
+           "tile_batch", "mean_of_runs"]  # fmt: skip
+
+_EXACT_MEAN = ("human", "objects", "human_base", "object_proposal", "fingers", "fingers_base")
 
 
 class BackboneError(ValueError):
@@ -227,3 +231,54 @@ def _pair(where: str, value: Any) -> tuple[BackboneOutput, Any]:
     if not isinstance(value, tuple) or len(value) != 2:
         raise BackboneError(f"backbone.{where}: expected a pair (BackboneOutput, state), got {type(value).__name__}")
     return value
+
+
+# -- mechanics of the optional members: auxiliary_loss and samples -------------------------------
+class _AttachLoss(torch.autograd.Function):
+    """Identity on ``x`` whose backward also sends gradient 1 to the scalar ``loss``."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, loss: torch.Tensor) -> torch.Tensor:
+        ctx.loss_meta = (loss.dtype, loss.device)
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dtype, device = ctx.loss_meta
+        return grad, torch.ones((), dtype=dtype, device=device)
+
+
+def attach_loss(x: torch.Tensor, loss: torch.Tensor) -> torch.Tensor:
+    """``x`` unchanged; back-propagating anything computed from it also minimises ``loss``.
+
+    This is how a backbone's own extra objective (Mod's KL) reaches the optimiser while
+    ``ForecastLoss`` stays unchanged; the reported loss total does not include it.
+    """
+    return _AttachLoss.apply(x, loss)
+
+
+def tile_batch(batch: Batch, samples: int) -> Batch:
+    """The batch repeated ``samples`` times along B (sample-major), for one batched call."""
+    changes: dict[str, Any] = {}
+    for f in fields(batch):
+        value = getattr(batch, f.name)
+        if isinstance(value, torch.Tensor):
+            changes[f.name] = value.repeat(samples, *([1] * (value.dim() - 1)))
+    return replace(batch, meta=list(batch.meta) * samples, **changes)
+
+
+def mean_of_runs(stage: StageOutput, samples: int) -> StageOutput:
+    """Mean over the runs; where every run agrees, that value exactly (stationary objects stay still)."""
+    values: dict[str, Any] = {}
+    for f in fields(StageOutput):
+        value = getattr(stage, f.name)
+        if value is None or f.name == "sides":
+            values[f.name] = None if value is None else value[: value.shape[0] // samples]
+            continue
+        runs = value.view(samples, -1, *value.shape[1:])  # (S, B, ...)
+        mean = runs.float().mean(0).to(value.dtype) if not value.is_floating_point() else runs.mean(0)
+        if f.name in _EXACT_MEAN:
+            mean = torch.where((runs == runs[0]).all(0), runs[0], mean)
+        values[f.name] = mean
+    return StageOutput(**values)
+

@@ -27,7 +27,7 @@ every run holds still stays exactly still.
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import fields
 from typing import Any
 
 import torch
@@ -40,14 +40,13 @@ from omm_pem.model.output import ForecastOutput, StageOutput
 from omm_pem.omm import ObjectMotionModule
 from omm_pem.pem import PoseEnsembleModule
 
-from .base import check_backbone
+from .base import attach_loss, check_backbone, mean_of_runs, tile_batch
 
 __all__ = ["AdaptedForecaster", "StageModules", "wrap", "entity_labels", "MODULE_CHOICES"]
 
 #: The ``modules`` argument of :func:`wrap` and ``build_backbone``.
 MODULE_CHOICES = ("none", "omm", "pem", "omm+pem")
 PAST_CHOICES = ("reconstruction", "ground_truth")
-_EXACT_MEAN = ("human", "objects", "human_base", "object_proposal", "fingers", "fingers_base")
 
 
 def rows(t: torch.Tensor | None) -> torch.Tensor | None:
@@ -66,29 +65,6 @@ def entity_labels(labels: torch.Tensor) -> torch.Tensor:
     human = labels.new_zeros(B, 1, C + 1)
     human[..., C] = 1.0
     return torch.cat([torch.cat([labels, labels.new_zeros(B, N, 1)], -1), human], dim=1)
-
-
-class _AttachLoss(torch.autograd.Function):
-    """Identity on ``x`` whose backward also sends gradient 1 to the scalar ``loss``."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, loss: torch.Tensor) -> torch.Tensor:
-        ctx.loss_meta = (loss.dtype, loss.device)
-        return x.clone()
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dtype, device = ctx.loss_meta
-        return grad, torch.ones((), dtype=dtype, device=device)
-
-
-def attach_loss(x: torch.Tensor, loss: torch.Tensor) -> torch.Tensor:
-    """``x`` unchanged; back-propagating anything computed from it also minimises ``loss``.
-
-    This is how a backbone's own extra objective (Mod's KL) reaches the optimiser while
-    ``ForecastLoss`` stays unchanged; the reported loss total does not include it.
-    """
-    return _AttachLoss.apply(x, loss)
 
 
 class StageModules(nn.Module):
@@ -268,9 +244,9 @@ class AdaptedForecaster(nn.Module):
         self._check(batch)
         if self.training or self.samples == 1:
             return self._run(batch, past, ground_truth_labels)
-        out = self._run(_tile_batch(batch, self.samples), past, ground_truth_labels)
-        rec = None if out.reconstruction is None else _mean_stage(out.reconstruction, self.samples)
-        return ForecastOutput(rec, _mean_stage(out.forecast, self.samples))
+        out = self._run(tile_batch(batch, self.samples), past, ground_truth_labels)
+        rec = None if out.reconstruction is None else mean_of_runs(out.reconstruction, self.samples)
+        return ForecastOutput(rec, mean_of_runs(out.forecast, self.samples))
 
     def num_parameters(self) -> int:
         """Trainable parameter count."""
@@ -424,30 +400,3 @@ def _stage(parts: HeadOutput | list[HeadOutput], B: int, T: int, sides: torch.Te
     if auxiliary is not None and auxiliary.requires_grad:
         values["human_base"] = attach_loss(values["human_base"], auxiliary)
     return StageOutput(sides=sides, **values)
-
-
-def _tile_batch(batch: Batch, samples: int) -> Batch:
-    """The batch repeated ``samples`` times along B (sample-major), for one batched call."""
-    changes: dict[str, Any] = {}
-    for f in fields(batch):
-        value = getattr(batch, f.name)
-        if isinstance(value, torch.Tensor):
-            changes[f.name] = value.repeat(samples, *([1] * (value.dim() - 1)))
-    return replace(batch, meta=list(batch.meta) * samples, **changes)
-
-
-def _mean_stage(stage: StageOutput, samples: int) -> StageOutput:
-    """Mean over the runs; where every run agrees, that value exactly (stationary objects stay still)."""
-    values: dict[str, Any] = {}
-    for f in fields(StageOutput):
-        value = getattr(stage, f.name)
-        if value is None or f.name == "sides":
-            values[f.name] = None if value is None else value[: value.shape[0] // samples]
-            continue
-        runs = value.view(samples, -1, *value.shape[1:])  # (S, B, ...)
-        mean = runs.float().mean(0).to(value.dtype) if not value.is_floating_point() else runs.mean(0)
-        if f.name in _EXACT_MEAN:
-            mean = torch.where((runs == runs[0]).all(0), runs[0], mean)
-        values[f.name] = mean
-    return StageOutput(**values)
-

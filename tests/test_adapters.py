@@ -18,7 +18,7 @@ from omm_pem.adapters import (
     check_backbone,
     wrap,
 )
-from omm_pem.adapters.wrap import _mean_stage
+from omm_pem.adapters.base import mean_of_runs
 from torch import nn
 
 from omm_pem.data.random_batch import random_batch
@@ -218,7 +218,7 @@ def test_mean_of_samples_is_exact_where_runs_agree():
     stage = StageOutput(human=torch.zeros(3, 1, 1, 3), objects=runs.reshape(3, 1, 2, 1, 3),
                         human_base=torch.zeros(3, 1, 1, 3), object_proposal=torch.zeros(3, 1, 2, 1, 3),
                         sides=torch.zeros(3, 2, dtype=torch.long))  # fmt: skip
-    mean = _mean_stage(stage, 3)
+    mean = mean_of_runs(stage, 3)
     assert mean.objects.shape == (1, 1, 2, 1, 3) and mean.sides.shape == (1, 2)
     assert (mean.objects[0, 0, 0] == 1.1).all()  # bit for bit
     torch.testing.assert_close(mean.objects[0, 0, 1], torch.full((1, 3), 2.5))
