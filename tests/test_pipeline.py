@@ -86,3 +86,22 @@ def test_machine_info_is_plain():
     info = machine_info()
     assert isinstance(info["cpu"], str) and info["torch_threads"] >= 1
     json.dumps(info)
+
+
+def test_results_page_renders_the_job(job, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "docs" / "scripts" / "make_results_page.py"
+    spec = importlib.util.spec_from_file_location("make_results_page", script)
+    page = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(page)
+    assert page.main(["--results", str(job / "results.json"), "--out", str(tmp_path / "r.md"), "--gif", "x.gif"]) == 0
+    text = (tmp_path / "r.md").read_text()
+    assert "omm-pem" in text or "run_main_job" in text
+    assert "| w/ GT |" in text and "![ours" in text and "## Against the paper's claims" in text
+    rows = json.loads((job / "results.json").read_text())["rows"]
+    checks = page.claims(rows)
+    assert len(checks) == 13 and all(holds in (True, False) for *_, holds in checks[:9])
+    ours, ablation = rows["ours"]["0:2"]["overall"], rows["w/o OMM+PEM"]["0:2"]["overall"]
+    assert dict(((c, col), h) for c, col, *_, h in checks)[("overall: ours < w/o OMM+PEM", "0:2")] == (ours < ablation)
