@@ -1,8 +1,6 @@
 """omm-pem: the Object Motion Module and the Pose Ensemble Module as plug-in components."""
 
 from .bps import BasisPointSet
-from .checkpoint import CheckpointError, load_checkpoint
-from .config import ConfigError, ExperimentConfig, apply_overrides, load_config, preset, save_config
 from .data.batch import Batch, validate_batch
 from .grabnet import GrabNetRefiner
 from .graph_gru import GraphGRU, complete_graph_edge_index, edge_messages
@@ -11,11 +9,9 @@ from .evaluate import Results, load_results, render_results_markdown, write_resu
 from .masking import UnimanualObservation, frozen_frame, mask_unimanual
 from .metrics import MetricAccumulator
 from .model import BimanualForecaster, ForecasterConfig, ForecastOutput, StageOutput
-from .model.registry import build_model
 from .omm import ObjectMotionModule, OMMOutput, omm_gate
 from .pem import ContactClassifier, PEMOutput, PoseEnsembleModule
 from .skeleton import LEFT, RIGHT, Skeleton
-from .train import TrainResult
 
 __version__ = "0.1.0"
 
@@ -50,15 +46,4 @@ __all__ = [
     "load_results",
     "render_results_markdown",
     "write_results",
-    # omm_pem.train.train is not re-exported either, for the same reason
-    "ExperimentConfig",
-    "ConfigError",
-    "apply_overrides",
-    "load_config",
-    "save_config",
-    "preset",
-    "build_model",
-    "TrainResult",
-    "CheckpointError",
-    "load_checkpoint",
 ]
