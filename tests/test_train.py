@@ -40,35 +40,32 @@ def _losses(history: list[dict]) -> list[dict]:
 
 
 def test_killed_run_resumes_to_the_same_losses(data_root: Path, tmp_path: Path, monkeypatch) -> None:
-    full = train(_config(data_root, tmp_path / "full", "train.epochs=3"), progress=False)
-    config = _config(data_root, tmp_path / "killed", "train.epochs=3")
+    full = train(_config(data_root, tmp_path / "full", "train.epochs=2"), progress=False)
+    config = _config(data_root, tmp_path / "killed", "train.epochs=2")
     original, calls = ForecastLoss.forward, {"n": 0}
 
-    def killed_in_epoch_three(self, output, batch):
+    def killed_in_epoch_two(self, output, batch):
         calls["n"] += torch.is_grad_enabled()  # training steps only, not validation
-        if calls["n"] == 8:  # the second batch of the third epoch
+        if calls["n"] == 5:  # the second batch of the second epoch
             raise KeyboardInterrupt
         return original(self, output, batch)
 
-    monkeypatch.setattr(ForecastLoss, "forward", killed_in_epoch_three)
+    monkeypatch.setattr(ForecastLoss, "forward", killed_in_epoch_two)
     with pytest.raises(KeyboardInterrupt):
         train(config, progress=False)
     monkeypatch.setattr(ForecastLoss, "forward", original)
-    assert read_checkpoint(tmp_path / "killed" / "last.pt")["epoch"] == 2
+    assert read_checkpoint(tmp_path / "killed" / "last.pt")["epoch"] == 1
     resumed = train(config, resume=True, progress=False)
     assert _losses(resumed.history) == _losses(full.history)  # bit for bit, every term
     for a, b in zip(full.model.state_dict().values(), resumed.model.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     csv_rows = [_losses(read_metrics_csv(tmp_path / run / "metrics.csv")) for run in ("killed", "full")]
-    assert csv_rows[0] == csv_rows[1] and len(csv_rows[0]) == 3
+    assert csv_rows[0] == csv_rows[1] and len(csv_rows[0]) == 2
     print("epoch totals:", [round(r["train/total"], 4) for r in full.history])
-
-
-def test_resume_extends_a_finished_run_exactly(data_root: Path, tmp_path: Path) -> None:
-    two = train(_config(data_root, tmp_path / "two", "train.epochs=2"), progress=False)
+    # a finished run extended by one epoch continues exactly too
     train(_config(data_root, tmp_path / "one", "train.epochs=1"), progress=False)
     extended = train(_config(data_root, tmp_path / "one", "train.epochs=2"), resume=True, progress=False)
-    assert _losses(extended.history) == _losses(two.history)
+    assert _losses(extended.history) == _losses(full.history)
 
 
 def test_run_folder_contents_and_best_selection(data_root: Path, tmp_path: Path) -> None:
@@ -173,7 +170,7 @@ def test_overfits_a_fixed_batch() -> None:
     model, loss_fn = BimanualForecaster(cfg), ForecastLoss(torch.tensor(cfg.arm_index))
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
-    for _ in range(120):
+    for _ in range(80):
         total = loss_fn(model(batch), batch)["total"]
         optimizer.zero_grad()
         total.backward()
@@ -181,6 +178,50 @@ def test_overfits_a_fixed_batch() -> None:
         losses.append(total.item())
     print(f"overfit: loss {losses[0]:.2f} -> {losses[-1]:.3f} ({100 * (1 - losses[-1] / losses[0]):.1f}% lower)")
     assert losses[-1] < 0.1 * losses[0]
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_epoch(data_root: Path, tmp_path: Path, monkeypatch) -> None:
+    original, calls = ForecastLoss.forward, {"n": 0}
+
+    def poisoned(self, output, batch):
+        terms = original(self, output, batch)
+        calls["n"] += torch.is_grad_enabled()
+        if calls["n"] > 3:  # the whole second epoch
+            terms["forecast/human"] = terms["forecast/human"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(ForecastLoss, "forward", poisoned)
+    with pytest.raises(FloatingPointError, match=r"\['train/forecast/human'\] became non-finite in epoch 2"):
+        train(_config(data_root, tmp_path / "run", "train.epochs=2"), progress=False)
+    assert read_checkpoint(tmp_path / "run" / "last.pt")["epoch"] == 1
+
+
+def test_progress_bars_and_tensorboard(data_root: Path, tmp_path: Path, monkeypatch, capsys) -> None:
+    import sys
+    import types
+
+    scalars = []
+
+    class Writer:  # stands in for torch.utils.tensorboard.SummaryWriter
+        def __init__(self, log_dir):
+            self.log_dir = log_dir
+
+        def add_scalar(self, tag, value, step):
+            scalars.append((tag, value, step))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            scalars.append(("closed", 0.0, 0))
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=Writer))
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    train(_config(data_root, tmp_path / "run", "train.epochs=1"), progress=True)
+    assert "epoch 1/1 step 3: train" in capsys.readouterr().err
+    tags = {tag for tag, _, _ in scalars}
+    assert {"step/total", "epoch/train/total", "epoch/val/total", "closed"} <= tags
+    assert [step for tag, _, step in scalars if tag == "step/total"] == [1, 2, 3]
 
 
 def test_tensorboard_events_written(data_root: Path, tmp_path: Path) -> None:
