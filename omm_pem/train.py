@@ -175,14 +175,17 @@ class _Run:
         self.val_loader = make_loader(shard, config.eval.batch_size, num_workers=tc.num_workers, pin_memory=pin)
 
     def _restore(self, state: dict[str, Any]) -> None:
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.epoch, self.step, self.wall = int(state["epoch"]), int(state["step"]), float(state["wall_time_s"])
-        self.best_val, self.best_epoch = state["best_val"], state["best_epoch"]
-        self.stopped_early, self.history = bool(state["stopped_early"]), list(state["history"])
-        states = state["rng"]
-        if self.ctx.rank < len(states):  # another process count cannot replay the same draws
-            restore_rng_state(states[self.ctx.rank])
+        try:
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.epoch, self.step, self.wall = int(state["epoch"]), int(state["step"]), float(state["wall_time_s"])
+            self.best_val, self.best_epoch = state["best_val"], state["best_epoch"]
+            self.stopped_early, self.history = bool(state["stopped_early"]), list(state["history"])
+            states = state["rng"]
+            if self.ctx.rank < len(states):  # another process count cannot replay the same draws
+                restore_rng_state(states[self.ctx.rank])
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise CheckpointError(f"resume: {self.last} cannot be restored ({type(exc).__name__}: {exc})") from None
 
     # -- the loop ---------------------------------------------------------------------------------
     def run(self) -> TrainResult:

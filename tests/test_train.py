@@ -157,8 +157,13 @@ def test_bad_runs_overwrite_nothing(data_root: Path, tmp_path: Path) -> None:
 def test_corrupt_last_checkpoint_stops_resume(data_root: Path, tmp_path: Path) -> None:
     config = _config(data_root, tmp_path / "run", "train.epochs=1")
     result = train(config, progress=False)
+    state = read_checkpoint(result.last_checkpoint)
     result.last_checkpoint.write_bytes(result.last_checkpoint.read_bytes()[:-100])
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        train(apply_overrides(config, ["train.epochs=2"]), resume=True, progress=False)
+    del state["rng"], state["format"]
+    save_checkpoint(state, result.last_checkpoint)
+    with pytest.raises(CheckpointError, match="cannot be restored .*'rng'"):
         train(apply_overrides(config, ["train.epochs=2"]), resume=True, progress=False)
 
 
