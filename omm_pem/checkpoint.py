@@ -36,10 +36,11 @@ class CheckpointError(ValueError):
 
 
 def capture_rng_state() -> dict[str, Any]:
-    """This process's generators: torch CPU (and CUDA), numpy's global, Python's ``random``."""
+    """This process's generators: torch CPU (and its CUDA device), numpy's global, Python's ``random``."""
     name, keys, pos, has_gauss, cached = np.random.get_state()
     version, state, gauss_next = random.getstate()
-    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else []
+    # the current device only: a process of a distributed run owns one GPU
+    cuda = [torch.cuda.get_rng_state()] if torch.cuda.is_available() and torch.cuda.is_initialized() else []
     return {
         "torch": torch.get_rng_state(), "cuda": list(cuda),
         "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
@@ -53,7 +54,7 @@ def restore_rng_state(state: dict[str, Any]) -> None:
     """Inverse of :func:`capture_rng_state`."""
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state(state["cuda"][0])
     n = state["numpy"]
     keys = n["keys"].numpy().astype(np.uint32)
     np.random.set_state((n["name"], keys, n["pos"], n["has_gauss"], n["cached_gaussian"]))

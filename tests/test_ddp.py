@@ -41,6 +41,8 @@ if __name__ == "__main__":
 import pytest  # noqa: E402  (only the pytest side needs it)
 from seq_factory import make_sequence  # noqa: E402
 
+pytestmark = pytest.mark.skipif(not torch.distributed.is_available(), reason="torch built without distributed")
+
 
 def _data(root: Path) -> Path:
     root.mkdir(parents=True)

@@ -167,6 +167,22 @@ def test_corrupt_last_checkpoint_stops_resume(data_root: Path, tmp_path: Path) -
         train(apply_overrides(config, ["train.epochs=2"]), resume=True, progress=False)
 
 
+def test_rng_states_survive_a_weights_only_round_trip(tmp_path: Path) -> None:
+    import random
+
+    import numpy as np
+
+    from omm_pem.checkpoint import capture_rng_state, restore_rng_state
+
+    torch.manual_seed(3), np.random.seed(3), random.seed(3)
+    np.random.normal()  # leaves a cached Gaussian in numpy's state
+    torch.save({"rng": capture_rng_state()}, tmp_path / "rng.pt")
+    first = (torch.rand(3), np.random.normal(size=3), np.random.normal(), random.random(), random.gauss(0, 1))
+    restore_rng_state(torch.load(tmp_path / "rng.pt", weights_only=True)["rng"])
+    again = (torch.rand(3), np.random.normal(size=3), np.random.normal(), random.random(), random.gauss(0, 1))
+    assert torch.equal(first[0], again[0]) and np.array_equal(first[1], again[1]) and first[2:] == again[2:]
+
+
 def test_overfits_a_fixed_batch() -> None:
     torch.manual_seed(0)
     cfg = ForecasterConfig(num_joints=53, fingers=0, num_objects=3, bps_size=8, observed=3, future=3,
