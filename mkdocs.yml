@@ -42,6 +42,9 @@ nav:
       - KIT MoCap: data_kit_mocap.md
       - KIT RGBD: data_kit_rgbd.md
       - Windows and batches: data_windows.md
+  - Adapters: adapters.md
   - Metrics and protocol: metrics.md
+  - Training: training.md
+  - CLI: cli.md
   - FAQ: faq.md
   - API: api.md

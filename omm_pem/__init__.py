@@ -1,14 +1,17 @@
 """omm-pem: the Object Motion Module and the Pose Ensemble Module as plug-in components."""
 
 from .bps import BasisPointSet
+from .checkpoint import load_checkpoint
+from .config import ExperimentConfig, preset
 from .data.batch import Batch, validate_batch
+from .evaluate import Results, load_results, render_results_markdown, write_results
 from .grabnet import GrabNetRefiner
 from .graph_gru import GraphGRU, complete_graph_edge_index, edge_messages
 from .losses import ForecastLoss
-from .evaluate import Results, load_results, render_results_markdown, write_results
 from .masking import UnimanualObservation, frozen_frame, mask_unimanual
 from .metrics import MetricAccumulator
 from .model import BimanualForecaster, ForecasterConfig, ForecastOutput, StageOutput
+from .model.registry import build_model
 from .omm import ObjectMotionModule, OMMOutput, omm_gate
 from .pem import ContactClassifier, PEMOutput, PoseEnsembleModule
 from .skeleton import LEFT, RIGHT, Skeleton
@@ -31,6 +34,10 @@ __all__ = [
     "ForecastOutput",
     "StageOutput",
     "ForecastLoss",
+    "ExperimentConfig",
+    "preset",
+    "build_model",
+    "load_checkpoint",
     "Batch",
     "validate_batch",
     "BasisPointSet",

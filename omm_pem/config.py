@@ -163,7 +163,9 @@ class ExperimentConfig:
         model_name (str): ``"reference"`` or a backbone: ``"mtgcn"``, ``"cahmp"``, ``"mod"``.
         modules (str): ``"none"``, ``"omm"``, ``"pem"`` or ``"omm+pem"``; for the reference model
             ``"none"`` is the "w/o OMM + PEM" ablation and sets ``model.use_modules``.
-        data (DataConfig), train (TrainConfig), eval (EvalConfig).
+        data (DataConfig): recordings, splits and windows.
+        train (TrainConfig): optimisation, checkpoints and logging.
+        eval (EvalConfig): the evaluation protocol's options.
 
     Example:
         >>> cfg = apply_overrides(preset("tiny"), ["train.lr=1e-3", "model.hidden=32"])

@@ -120,7 +120,7 @@ class Batch:
 def _expect(name: str, value: torch.Tensor, shape: tuple[int | None, ...], dtype=None) -> None:
     if not isinstance(value, torch.Tensor):
         raise ValueError(f"{name}: expected a tensor, got {type(value).__name__}")
-    ok = value.dim() == len(shape) and all(s is None or s == v for s, v in zip(shape, value.shape))
+    ok = value.dim() == len(shape) and all(s is None or s == v for s, v in zip(shape, value.shape, strict=True))
     if not ok:
         wanted = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name}: expected shape {wanted}, got {tuple(value.shape)}")

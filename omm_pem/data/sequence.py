@@ -178,9 +178,8 @@ class Sequence:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Sequence):
             return NotImplemented
-        return _to_arrays(self).keys() == _to_arrays(other).keys() and all(
-            np.array_equal(a, b) for a, b in zip(_to_arrays(self).values(), _to_arrays(other).values())
-        )
+        mine, theirs = _to_arrays(self), _to_arrays(other)
+        return mine.keys() == theirs.keys() and all(np.array_equal(mine[k], theirs[k]) for k in mine)
 
     # -- persistence ------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
