@@ -114,41 +114,56 @@ def test_wrap_time_probe_leaves_weights_statistics_and_random_state_alone():
 
 
 class Flicker(nn.Module):
-    """A gate classifier φ_c1 whose logit is a pseudo-random function of its input: gates open and
-    close across objects and steps, so a rollout holds still and moving objects alike."""
+    """A gate classifier φ_c1 whose logit is a pseudo-random function of its input [g, l]: gates open
+    and close across objects and steps, so a rollout holds still and moving objects alike. With
+    ``labels_only`` it reads the class one-hot alone, the same in every run of a stochastic backbone."""
+
+    def __init__(self, labels_only: bool = False) -> None:
+        super().__init__()
+        self.labels_only = labels_only
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.labels_only:
+            x = x[..., -CFG.num_classes :] * torch.arange(CFG.num_classes, dtype=x.dtype)
         return 10.0 * torch.sin(1e3 * x.sum(-1, keepdim=True))
 
 
-def flicker_gates(model: nn.Module) -> None:
+def flicker_gates(model: nn.Module, labels_only: bool = False) -> None:
     for stage in (model.rec_modules, model.fc_modules):
         if stage is not None and stage.omm is not None:
-            stage.omm.classifier = Flicker()
+            stage.omm.classifier = Flicker(labels_only)
 
 
-@settings(max_examples=6, deadline=None)
-@given(name=st.sampled_from(sorted(BACKBONES)), modules=st.sampled_from(["omm", "omm+pem"]),
-       seed=st.integers(0, 10_000), past=st.sampled_from(["reconstruction", "ground_truth"]))  # fmt: skip
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+@pytest.mark.parametrize("modules", ["omm", "omm+pem"])
+@settings(max_examples=3, deadline=None)
+@given(seed=st.integers(0, 10_000), past=st.sampled_from(["reconstruction", "ground_truth"]))
 def test_gated_objects_are_bitwise_still_over_the_whole_forecast(name, modules, seed, past):
-    """Acceptance: in evaluation an object whose gate is closed keeps its previous pose exactly."""
+    """Acceptance: in evaluation an object whose gate is closed keeps its previous pose exactly.
+
+    Mod is checked per run (``samples = 1``) and as the mean of its 16 runs, where a closed gate
+    means closed in every run.
+    """
     torch.manual_seed(seed)
-    model = build_backbone(name, modules, CFG)
-    flicker_gates(model)
+    model = build_backbone(name, modules, CFG).eval()
     b = batch(seed=seed)
-    with torch.no_grad():
-        out = model.eval()(b, past=past)
-    start = b.past("objects") if past == "ground_truth" else out.reconstruction.objects
-    seq = torch.cat([start[:, -1:], out.forecast.objects], 1)  # (B, 1 + T2, N, K, D)
-    still = (seq[:, 1:] == seq[:, :-1]).flatten(3).all(-1)  # bitwise, (B, T2, N)
-    gated = (out.forecast.alpha == 0) & b.object_mask[:, None]
-    assert gated.any() and (~gated & b.object_mask[:, None]).any()
-    assert still[gated].all()
-    rec = out.reconstruction  # eq. 4: a closed gate gives the observed previous pose exactly
-    obs = b.observed_objects
-    previous = torch.cat([obs[:, :1], obs[:, :-1]], 1)
-    shut = (rec.alpha == 0) & b.object_mask[:, None]
-    assert (rec.objects == previous).flatten(3).all(-1)[shut].all()
+    for samples in sorted({1, model.samples}):
+        model.samples = samples
+        flicker_gates(model, labels_only=samples > 1)
+        with torch.no_grad():
+            out = model(b, past=past)
+        start = b.past("objects") if past == "ground_truth" else out.reconstruction.objects
+        seq = torch.cat([start[:, -1:], out.forecast.objects], 1)  # (B, 1 + T2, N, K, D)
+        still = (seq[:, 1:] == seq[:, :-1]).flatten(3).all(-1)  # bitwise, (B, T2, N)
+        gated = (out.forecast.alpha == 0) & b.object_mask[:, None]
+        assert gated.any() and (~gated & b.object_mask[:, None]).any()
+        assert still[gated].all()
+        rec = out.reconstruction  # eq. 4: a closed gate gives the observed previous pose exactly
+        obs = b.observed_objects
+        previous = torch.cat([obs[:, :1], obs[:, :-1]], 1)
+        shut = (rec.alpha == 0) & b.object_mask[:, None]
+        assert shut.any()
+        assert (rec.objects == previous).flatten(3).all(-1)[shut].all()
 
 
 @pytest.mark.parametrize("name", sorted(BACKBONES))
