@@ -22,11 +22,16 @@ forecast is the last reconstructed frame plus Σ Δ.
 
 Choices where the sources are silent (``backbones.md`` §8, marked *choice* below): coordinate
 nodes rather than marker nodes; padded object slots zeroed (they send nothing through A); the
-trunk has 2 blocks and each branch 1 (≈ 2.85 M parameters at KIT MoCap sizes); the forecast from
-the model's own reconstruction reuses the single trunk pass over the unimanual input, and the
-0:2* forecast runs the trunk on the true bimanual past (missing flags 0). Features for the OMM
-and the PEM: each branch's hidden node features averaged over an entity's nodes, with the
-entity's output and its displacement at frame t, through one Linear per entity type.
+trunk has 2 blocks and each branch 1 (≈ 2.85 M parameters at KIT MoCap sizes). *Choice*: the
+repair branch reads the unimanual input and the prediction branch reads a complete past, the
+model's reconstruction (0:2, and in training) or the true one (0:2*), both through the one shared
+trunk. ``backbones.md`` §4.4 proposes one trunk pass over the unimanual input for both branches;
+then 0:2* feeds the prediction branch an input it never saw in training (complete arm, no missing
+flags), and on the synthetic benchmark its gates and forecasts degraded there (0:2* overall
+38.0 mm with modules against 25.0 mm without), so each branch reads the input of its stage, as
+the seed model's stages do. Features for the OMM and the PEM: each branch's hidden node features
+averaged over an entity's nodes, with the entity's output and its displacement at frame t,
+through one Linear per entity type.
 """
 
 from __future__ import annotations
@@ -152,22 +157,19 @@ class MTGCN(nn.Module):
 
     # -- protocol ---------------------------------------------------------------------------
     def reconstruct(self, batch: Batch) -> BackboneOutput:
-        """Both branches from one trunk pass over the unimanual input; the prediction is the memory."""
+        """The repair branch on the unimanual input (missing flags on the masked arm)."""
         flags = self.missing[batch.side]  # (B, n)
-        repair, prediction = self._branches(batch, batch.observed_human, batch.observed_fingers,
-                                            batch.observed_objects, flags)  # fmt: skip
-        repair.memory = prediction
-        return repair
+        obs = (batch.observed_human, batch.observed_fingers, batch.observed_objects)
+        return self._branch(0, batch, *obs, flags)
 
     def start(self, batch: Batch, human, fingers, objects, memory: Any = None) -> tuple[BackboneOutput, None]:
-        """All T2 displacements: from the reconstruction's trunk pass, or the trunk on ``human`` …"""
-        if memory is not None:
-            return memory, None
+        """All T2 displacements: the prediction branch on a complete past (B, T1, ...), flags 0."""
         flags = human.new_zeros(human.shape[0], self.nodes)
-        return self._branches(batch, human, fingers, objects, flags)[1], None
+        return self._branch(1, batch, human, fingers, objects, flags), None
 
     # -- network ----------------------------------------------------------------------------
-    def _branches(self, batch, human, fingers, objects, flags) -> tuple[BackboneOutput, BackboneOutput]:
+    def _branch(self, k: int, batch: Batch, human, fingers, objects, flags) -> BackboneOutput:
+        """The shared trunk, then branch ``k`` (0 repair, 1 prediction), then the inverse DCT."""
         c = self.config
         B, T1, T = human.shape[0], c.observed, c.observed + c.future
         node_mask = self._node_mask(batch.object_mask).to(human.dtype)  # (B, n)
@@ -181,19 +183,16 @@ class MTGCN(nn.Module):
         h = _layer(self.input, self.input_norm, self.dropout, x, node_mask)
         for block in self.trunk:
             h = block(h, node_mask)
-        outs = []
-        for k in range(2):
-            hidden = self.branch_blocks[k](h, node_mask)  # (B, n, H)
-            dct_out = (self.branch_out[k](hidden) + coeffs) * node_mask[..., None]
-            traj = torch.einsum("kt,bnk->btn", dct, dct_out)  # (B, T, n), the inverse DCT
-            if k == 0:  # repair: positions of the observed frames, and their frame-to-frame steps
-                positions = traj[:, :T1]
-                steps = positions - torch.cat([positions[:, :1], positions[:, :-1]], 1)
-            else:  # prediction: Δ^t = P^{T1-1+t} - P^{T1-2+t}, t = 1 … T2
-                positions = traj[:, T1:]
-                steps = positions - traj[:, T1 - 1 : -1]
-            outs.append(self._read(k, positions if k == 0 else steps, positions, steps, hidden, batch.object_mask))
-        return outs[0], outs[1]
+        hidden = self.branch_blocks[k](h, node_mask)  # (B, n, H)
+        dct_out = (self.branch_out[k](hidden) + coeffs) * node_mask[..., None]  # residual in DCT space
+        traj = torch.einsum("kt,bnk->btn", dct, dct_out)  # (B, T, n), the inverse DCT
+        if k == 0:  # repair: positions of the observed frames, and their frame-to-frame steps
+            positions = traj[:, :T1]
+            steps = positions - torch.cat([positions[:, :1], positions[:, :-1]], 1)
+            return self._read(k, positions, positions, steps, hidden, batch.object_mask)
+        positions = traj[:, T1:]  # prediction: Δ^t = P^{T1-1+t} - P^{T1-2+t}, t = 1 … T2
+        steps = positions - traj[:, T1 - 1 : -1]
+        return self._read(k, steps, positions, steps, hidden, batch.object_mask)
 
     def _read(self, k, values, positions, steps, hidden, object_mask) -> BackboneOutput:
         """Branch ``k``'s node values (B, T', n) as poses or displacements, with the features."""

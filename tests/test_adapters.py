@@ -58,6 +58,33 @@ class Stub(nn.Module):
         return out, None
 
 
+class Remembering(Stub):
+    """Hands a marker from reconstruct to start through ``memory``."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def reconstruct(self, batch):
+        B, T, N = batch.batch_size, batch.observed_steps, batch.num_objects
+        z = batch.human.new_zeros
+        return BackboneOutput(objects=z(B, T, N, 4, 3), human=z(B, T, 53, 3), fingers=z(B, T, 2, 19),
+                              features=z(B, T, N + 1, 3), memory="from reconstruct")  # fmt: skip
+
+    def start(self, batch, human, fingers, objects, memory=None):
+        self.seen.append(memory)
+        return super().start(batch, human, fingers, objects, memory)
+
+
+def test_memory_reaches_start_only_from_the_reconstruction():
+    model = wrap(Remembering(), "omm+pem", CFG).eval()
+    model.backbone.seen.clear()
+    with torch.no_grad():
+        model(batch())
+        model(batch(), past="ground_truth")
+    assert model.backbone.seen == ["from reconstruct", None]
+
+
 def test_stub_wraps():
     model = wrap(Stub(), "omm+pem", CFG)
     assert model(batch()).reconstruction is None  # no reconstruct(): forecasting from ȳ, x̄

@@ -113,19 +113,21 @@ def test_dct_is_orthonormal_and_matches_scipy():
     np.testing.assert_allclose(d.numpy() @ x, scipy.fft.dct(x, norm="ortho"), atol=1e-5)
 
 
-def test_mtgcn_forecast_reuses_the_reconstruction_pass():
-    """0:2 forecasts from the one trunk pass over the unimanual input (its memory)."""
+def test_mtgcn_prediction_reads_the_past_it_is_given():
+    """0:2 forecasts from the reconstruction, 0:2* from the true past: the same branch, other inputs."""
     cfg = small_config()
     torch.manual_seed(0)
     backbone = MTGCN(cfg, features=True).eval()
     batch = batch_for(cfg)
     with torch.no_grad():
         rec = backbone.reconstruct(batch)
-        reused, _ = backbone.start(batch, rec.human, rec.fingers, rec.objects, memory=rec.memory)
-        fresh, _ = backbone.start(batch, rec.human, rec.fingers, rec.objects)
-    assert reused is rec.memory
-    assert reused.objects.shape == (4, cfg.future, cfg.num_objects, cfg.markers, cfg.dims)
-    assert not torch.equal(reused.human, fresh.human)  # the 0:2* path runs the trunk again
+        from_rec, _ = backbone.start(batch, rec.human, rec.fingers, rec.objects)
+        from_truth, _ = backbone.start(batch, batch.past("human"), batch.past("fingers"), batch.past("objects"))
+        again, _ = backbone.start(batch, rec.human, rec.fingers, rec.objects)
+    assert from_rec.objects.shape == (4, cfg.future, cfg.num_objects, cfg.markers, cfg.dims)
+    assert not torch.equal(from_rec.human, from_truth.human)
+    assert torch.equal(from_rec.human, again.human)  # one-shot and deterministic in evaluation
+    assert rec.memory is None
 
 
 def test_mod_hands_default_to_the_kit_hand_markers():
