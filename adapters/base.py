@@ -67,7 +67,7 @@ class BackboneOutput:
         features (Tensor | None): g, (..., N+1, F), objects first, human last; None only for a
             backbone that was built without exposing features (it cannot carry the modules).
         memory (Any): ``reconstruct`` only: what ``start`` may reuse when forecasting from this
-            reconstruction (MTGCN's single trunk pass); None otherwise.
+            reconstruction (a backbone whose forecast reuses its reconstruction pass); None otherwise.
         auxiliary_loss (Tensor | None): a weighted scalar the backbone also minimises (Mod's KL);
             the wrapper adds its gradient in the backward pass of the stage it belongs to.
     """
