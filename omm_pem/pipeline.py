@@ -13,7 +13,7 @@
 5. write ``summary.txt`` (command, machine, timings, table) and print the table.
 
 ``results.json`` records the run in ``config``: the command, the machine (CPU, cores, torch
-threads, load), the wall time of every phase and both experiment configs.
+threads, load), the wall time of every phase, the process's CPU time and both experiment configs.
 """
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     from .train import train
     from .viz import render_gif
 
-    started = time.perf_counter()
+    started, cpu_start = time.perf_counter(), time.process_time()
     command = "omm-pem " + shlex.join(sys.argv[1:]) if Path(sys.argv[0]).name in ("omm-pem", "__main__.py") \
         else f"run_main_job({str(out_dir)!r}, preset={preset!r}, seed={seed}, device={device!r})"  # fmt: skip
     out = Path(out_dir)
@@ -175,8 +175,10 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     timings["total_s"] = time.perf_counter() - started
 
     machine["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    # CPU seconds of all this process's threads: with the wall time it shows how much a busy machine cost
     run = {"command": command, "preset": preset, "seed": seed, "device": str(dev), "machine": machine,
-           "timings_s": timings, "data": data, "parameters": parameters, "trained": trained,
+           "timings_s": timings, "cpu_time_s": time.process_time() - cpu_start, "data": data,
+           "parameters": parameters, "trained": trained,
            "gif": {"files": gifs, "window": {"index": index, "sequence": meta["sequence"],
                                              "start_s": meta["start"], "side": meta["side"]}}}  # fmt: skip
     written = write_results(results, out, config={"run": run, "experiments": configs})
@@ -226,7 +228,8 @@ def _summary(run: dict[str, Any], table: str) -> str:
         f"preset: {run['preset']}  seed: {run['seed']}  device: {run['device']}",
         f"machine: {m['cpu']}, {m['nproc']} cores, torch {m['torch']} with {m['torch_threads']} threads, "
         f"python {m['python']}, load average {np.round(m['load_average'] or [], 2).tolist()} at the start",
-        "wall time: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items()),
+        "wall time: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items())
+        + f"; CPU time {run['cpu_time_s']:.0f} s",
         f"data: {run['data']}",
         f"parameters: {run['parameters']}",
     ]

@@ -3,12 +3,12 @@
 Usage::
 
     python docs/scripts/make_results_page.py [--results docs/results.json] [--out docs/results.md]
-                                             [--gif img/quick_forecast.gif]
+                                             [--gif img/quick_forecast.gif] [--notes docs/results_notes.md]
 
 The page states how the numbers were made (command, machine, wall time), shows the table in the
 paper's layout (:func:`omm_pem.evaluate.render_results_markdown`), checks the paper's claims
-against the measured rows, and links the GIF. Nothing is typed in by hand: rerun the script after
-replacing results.json.
+against the measured rows, links the GIF, and ends with the analysis in ``--notes`` (written by
+hand for the run at hand: rerun the script, and revise the notes, after replacing results.json).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from pathlib import Path
 from omm_pem.evaluate import render_results_markdown
 
 COLUMNS = ("-1:0", "0:2", "0:2*")
+BUDGET_S = 20 * 60  # the issue's limit for the quick job on 2 CPU cores
 
 
 def _value(rows: dict, row: str, column: str, key: str) -> float | None:
@@ -62,7 +63,7 @@ def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
-def render_page(results: dict, gif: str | None) -> str:
+def render_page(results: dict, gif: str | None, notes: str | None = None) -> str:
     """The Markdown of docs/results.md."""
     run = results.get("config", {}).get("run", {})
     machine, timings = run.get("machine", {}), run.get("timings_s", {})
@@ -88,6 +89,12 @@ def render_page(results: dict, gif: str | None) -> str:
     if timings:
         lines[-1] += " (" + ", ".join(f"{k.removesuffix('_s').replace('_', ' ')} {v:.0f} s"
                                       for k, v in timings.items() if k != "total_s") + ")."  # fmt: skip
+    if run.get("cpu_time_s") is not None:
+        lines.append(f"- CPU time of the job's process (all threads): {run['cpu_time_s'] / 60:.1f} min.")
+    if total is not None:
+        verdict = "within it" if total <= BUDGET_S else "over it"
+        lines.append(f"- Budget: the issue asks the quick job to finish in at most {BUDGET_S // 60} min on 2 CPU "
+                     f"cores; this run took {total / 60:.1f} min of wall time, {verdict}.")  # fmt: skip
     data = run.get("data", {})
     if data:
         lines.append(f"- Data: synthetic recordings {data.get('recordings')}; windows {data.get('windows')} "
@@ -114,6 +121,8 @@ def render_page(results: dict, gif: str | None) -> str:
                   f"{window.get('side', '?')} arm masked (the window whose masked hand is in contact longest). "
                   "Observed frames show the reconstruction, then the forecast; the bars below compare the "
                   "true and predicted object in contact per hand (white: not classified)."]  # fmt: skip
+    if notes:
+        lines += ["", notes.strip()]
     return "\n".join(lines) + "\n"
 
 
@@ -123,11 +132,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", default=str(here / "results.json"), help="the results.json to render")
     parser.add_argument("--out", default=str(here / "results.md"), help="the page to write")
     parser.add_argument("--gif", default="img/quick_forecast.gif", help="GIF link, relative to the page")
+    parser.add_argument("--notes", default=str(here / "results_notes.md"),
+                        help="Markdown appended at the end (the analysis of this run), if the file exists")
     args = parser.parse_args(argv)
     results = json.loads(Path(args.results).read_text(encoding="utf-8"))
+    notes = Path(args.notes).read_text(encoding="utf-8") if Path(args.notes).is_file() else None
     out = Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(render_page(results, args.gif), encoding="utf-8")
+    tmp.write_text(render_page(results, args.gif, notes), encoding="utf-8")
     os.replace(tmp, out)
     print(f"wrote {out}")
     return 0
