@@ -46,5 +46,7 @@ nav:
   - Metrics and protocol: metrics.md
   - Training: training.md
   - CLI: cli.md
+  - Results: results.md
+  - Benchmarks: benchmarks.md
   - FAQ: faq.md
   - API: api.md
