@@ -35,7 +35,7 @@ from torch import nn
 
 from omm_pem.data.batch import Batch
 from omm_pem.model.config import ForecasterConfig
-from omm_pem.model.heads import HeadOutput
+from omm_pem.model.heads import HeadOutput, keep_observed
 from omm_pem.model.output import ForecastOutput, StageOutput
 from omm_pem.omm import ObjectMotionModule
 from omm_pem.pem import PoseEnsembleModule
@@ -118,7 +118,7 @@ class StageModules(nn.Module):
             tuple: pose, fingers, contact logits, β, Φ for every (side, object); None where absent.
         """
         if observed is not None:
-            human, fingers = self._keep_observed(*observed, human, fingers, sides[:, 0])
+            human, fingers = keep_observed(self.arm_index, *observed, human, fingers, sides[:, 0])
         if self.pem is None:
             return human, fingers, None, None, None
         out = self.pem(
@@ -164,17 +164,6 @@ class StageModules(nn.Module):
         )  # fmt: skip
         return HeadOutput(pose, objects, rows(human), proposal, hand, rows(fingers), alpha, logit, logits, beta,
                           refined)  # fmt: skip
-
-    def _keep_observed(self, observed, observed_fingers, psi, psi_fingers, side):
-        """ȳ outside the arm of ``side`` and Ψ on it: the base of eq. 8."""
-        R, D = observed.shape[0], observed.shape[-1]
-        idx = self.arm_index[side][..., None].expand(R, -1, D)  # (R, A, D)
-        pose = observed.scatter(1, idx, torch.gather(psi, 1, idx))
-        fingers = None
-        if psi_fingers is not None:
-            fidx = side.view(R, 1, 1).expand(R, 1, psi_fingers.shape[-1])
-            fingers = observed_fingers.scatter(1, fidx, torch.gather(psi_fingers, 1, fidx))
-        return pose, fingers
 
 
 class AdaptedForecaster(nn.Module):

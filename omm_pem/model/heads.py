@@ -15,7 +15,7 @@ from ..omm import ObjectMotionModule, mlp
 from ..pem import PoseEnsembleModule
 from .config import ForecasterConfig
 
-__all__ = ["StageHeads", "HeadOutput"]
+__all__ = ["StageHeads", "HeadOutput", "keep_observed"]
 
 
 @dataclass
@@ -117,13 +117,15 @@ class StageHeads(nn.Module):
                 fingers = None if fingers is None else fingers + previous_fingers
             human, hand = pose, fingers
             if observed_pose is not None:
-                human, hand = self._keep_observed(observed_pose, observed_fingers, pose, fingers, sides[:, 0])
+                human, hand = keep_observed(self.arm_index, observed_pose, observed_fingers, pose, fingers, sides[:, 0])
             return HeadOutput(human, proposal, pose, proposal, hand, fingers)
         omm = self.omm(g_obj, object_labels, previous_objects, object_mask, alpha_override=alpha_override)
         psi, psi_fingers = self.pem.decode(g_h, previous_pose, previous_fingers)  # ŷ_Ψ, eq. 6 / 14
         base, base_fingers = psi, psi_fingers
         if observed_pose is not None:
-            base, base_fingers = self._keep_observed(observed_pose, observed_fingers, psi, psi_fingers, sides[:, 0])
+            base, base_fingers = keep_observed(
+                self.arm_index, observed_pose, observed_fingers, psi, psi_fingers, sides[:, 0]
+            )
         pem = self.pem(
             g, entity_labels, omm.pose if refiner_objects is None else refiner_objects, object_mask,
             sides, base_pose=base, base_fingers=base_fingers, context_pose=context_pose, bps=bps,
@@ -136,13 +138,31 @@ class StageHeads(nn.Module):
             beta=pem.beta, refined=pem.refined,
         )  # fmt: skip
 
-    def _keep_observed(self, observed, observed_fingers, psi, psi_fingers, side):
-        """ȳ outside the arm of ``side`` and Ψ on it: the base of eq. 8."""
-        R, D = observed.shape[0], observed.shape[-1]
-        idx = self.arm_index[side][..., None].expand(R, -1, D)  # (R, A, D)
-        pose = observed.scatter(1, idx, torch.gather(psi, 1, idx))
-        fingers = None
-        if psi_fingers is not None:
-            fidx = side.view(R, 1, 1).expand(R, 1, psi_fingers.shape[-1])
-            fingers = observed_fingers.scatter(1, fidx, torch.gather(psi_fingers, 1, fidx))
-        return pose, fingers
+
+def keep_observed(
+    arm_index: torch.Tensor,
+    observed: torch.Tensor,
+    observed_fingers: torch.Tensor | None,
+    psi: torch.Tensor,
+    psi_fingers: torch.Tensor | None,
+    side: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The base of eq. 8: ȳ outside the arm of ``side``, Ψ on that arm (and that hand's fingers).
+
+    Args:
+        arm_index (Tensor): (2, A) arm joints per side.
+        observed (Tensor): ȳ, (R, J, D). observed_fingers: (R, 2, F) or None.
+        psi (Tensor): Ψ's pose, (R, J, D). psi_fingers: (R, 2, F) or None.
+        side (Tensor): (R,) long, the masked side.
+
+    Shape:
+        returns the pose (R, J, D) and the fingers (R, 2, F) or None.
+    """
+    R, D = observed.shape[0], observed.shape[-1]
+    idx = arm_index[side][..., None].expand(R, -1, D)  # (R, A, D)
+    pose = observed.scatter(1, idx, torch.gather(psi, 1, idx))
+    fingers = None
+    if psi_fingers is not None:
+        fidx = side.view(R, 1, 1).expand(R, 1, psi_fingers.shape[-1])
+        fingers = observed_fingers.scatter(1, fidx, torch.gather(psi_fingers, 1, fidx))
+    return pose, fingers
