@@ -193,8 +193,9 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
 def _write_dataset(config, folder: Path, resume: bool):
     """Generate the synthetic recordings once into ``folder`` (``.npz``) and read them from there.
 
-    Both trainings and the evaluation then see the very same recordings, and a resumed job reuses
-    them; the take split is the synthetic source's (``sources.DEFAULT_TAKES``).
+    Both trainings and the evaluation then see the very same recordings, in the generator's order,
+    and a resumed job reuses them; the take split is the synthetic source's
+    (``sources.DEFAULT_TAKES``), so the windows are exactly those of ``data.source=synthetic``.
     """
     from .config import apply_overrides
     from .data.sources import load_sequences
@@ -203,8 +204,10 @@ def _write_dataset(config, folder: Path, resume: bool):
         recordings = {}
         for split in load_sequences(config).values():
             recordings.update({seq.name: seq for seq in split or []})
-        for name, seq in recordings.items():
-            seq.save(folder / Path(*name.split("/")).with_suffix(".npz"))
+        for k, (name, seq) in enumerate(recordings.items()):
+            # numbered so that the npz source (sorted file names) keeps the generator's order, on which
+            # the window index, the distractor donors and hence the training order depend
+            seq.save(folder / f"{k:04d}_{name.replace('/', '_')}.npz")
     return apply_overrides(config, ["data.source=npz", f"data.root={folder}"])
 
 

@@ -25,6 +25,24 @@ def test_job_writes_every_file(job):
     assert {"results.json", "results.md", "results.csv", "summary.txt", "forecast.gif",
             "forecast_ablation.gif", "ours", "ablation"} <= names  # fmt: skip
     assert {"best.pt", "last.pt", "config.yaml"} <= {p.name for p in (job / "ours").iterdir()}
+    files = sorted(p.name for p in (job / "data").glob("*.npz"))
+    assert len(files) == 6 and files[0] == "0000_Cut_subject_0_take_0.npz"  # 2 tasks x 3 takes
+
+
+def test_written_data_gives_the_synthetic_windows(tmp_path):
+    from omm_pem.config import apply_overrides, preset
+    from omm_pem.data.sources import build_datasets
+    from omm_pem.pipeline import _write_dataset
+
+    config = apply_overrides(preset("tiny"), SMALL)
+    direct, written = build_datasets(config), build_datasets(_write_dataset(config, tmp_path / "data", False))
+    for split in ("train", "val"):
+        a, b = getattr(direct, split), getattr(written, split)
+        assert [p.name for p in a.prepared] == [p.name for p in b.prepared] and len(a) == len(b)
+        for i in range(0, len(a), 7):
+            for key, value in a[i].items():
+                if key != "meta" and value is not None:
+                    np.testing.assert_array_equal(value, b[i][key])
 
 
 def test_results_have_the_three_rows_and_the_run(job):
