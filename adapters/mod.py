@@ -11,7 +11,7 @@ embedded and concatenated with its one-hot (C classes + left + right). Per step:
 .. math::
     (\mu_p, \log\sigma_p^2) = \mathrm{prior}(v^t),\qquad
     (\mu_q, \log\sigma_q^2) = \mathrm{posterior}(v^{\mathrm{target}}),\qquad
-    z^t \sim \mathcal{N}(\mu, \sigma^2)\ \text{(posterior in training, prior otherwise)}
+    z^t \sim \mathcal{N}(\mu, \sigma^2)\ \text{(posterior where fed true frames in training, else prior)}
 
     g^t = \mathrm{EdgeConv}_{\mathrm{out}}\big(\mathrm{GRU}([\mathrm{EdgeConv}(v^t), z^t, p^t])\big),\qquad
     \hat{x}^{t+1} = x^t + W_o [g_i^t, l_i],\quad \hat{w}^{t+1} = w^t + W_w [g_s^t, l_s]
@@ -27,9 +27,12 @@ Adaptation (``backbones.md`` §6.3): no action label (the finger attention's act
 learned query per hand); the progress ratio p^t is the frame index / (T1 + T2); absolute
 reconstruction heads read the unimanual window (trained on the missing arm and the objects, as the
 seed paper did); forecasting rolls out the velocity heads; evaluation averages 16 samples.
-*Choices*: one set of recurrent weights encodes the unimanual window and the bimanual past; the
-posterior is used for every training window (the release ties it to the teacher-forced ones); each
-hand uses its own finger GRU (the release builds both but runs the left one for both hands).
+As released, z comes from the posterior for the windows fed true frames (teacher-forced ones, which
+the rollout feeds bit for bit) and from the prior for the windows fed their own predictions, so the
+decoder learns to work from the prior's z; the reconstruction pass, always fed the observation,
+draws that choice per window with the same ratio. *Choices*: one set of recurrent weights encodes
+the unimanual window and the bimanual past; each hand uses its own finger GRU (the release builds
+both but runs the left one for both hands).
 Sizes: GRU hidden h = 13/16 · ``hidden`` (208), edge and embedding width ``hidden``/4, z = 4 per
 node: ≈ 3.0 M parameters at KIT MoCap sizes.
 """
@@ -112,12 +115,26 @@ class GraphRecurrent(nn.Module):
         real = node_mask.reshape(-1).nonzero().squeeze(1)  # the GRU runs on real nodes only
         if state is None:
             state = seq.new_zeros(self.layers, B * E, self.hidden)
-            first = self.init(seq[real, 0]).view(-1, self.layers, self.hidden).transpose(0, 1)
+            first = _initial_state(self.init, seq[real, 0], self.layers)
         else:
             first = state[:, real]
         out, last = self.gru(seq[real], first.contiguous())
         out = seq.new_zeros(B * E, T, self.hidden).index_copy(0, real, out)
         return out.view(B, E, T, -1).transpose(1, 2), state.index_copy(1, real, last)
+
+
+def _initial_state(init: nn.Linear, first: torch.Tensor, layers: int) -> torch.Tensor:
+    """A GRU's initial state (layers, R, H) from its first input (R, F), in the GRU's range (−1, 1).
+
+    *Choice*: the release uses the Linear alone; on centimetre inputs that starts the state near
+    ±170 and, at short training budgets, the forecast drifted by centimetres per step.
+    """
+    return torch.tanh(init(first)).view(first.shape[0], layers, -1).transpose(0, 1).contiguous()
+
+
+def _fed_truth(fed: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """(B,) bool: the windows fed the true frames (teacher forcing feeds them bit for bit)."""
+    return (fed == truth).flatten(1).all(1)
 
 
 class Mod(nn.Module):
@@ -182,17 +199,21 @@ class Mod(nn.Module):
     def reconstruct(self, batch: Batch) -> BackboneOutput:
         """Encode the unimanual window; absolute heads reconstruct each observed frame."""
         fed = (batch.observed_human, batch.observed_fingers, batch.observed_objects)
-        target = (batch.past("human"), batch.past("objects")) if self.training else None
-        out, _ = self._run(batch, *fed, target, None, 0, "reconstruction")
+        target, posterior = None, None
+        if self.training:  # the release's per-window draw: posterior z for a share of the windows
+            target = (batch.past("human"), batch.past("objects"))
+            posterior = torch.rand(batch.batch_size, device=batch.human.device) < self.teacher_forcing
+        out, _ = self._run(batch, *fed, target, None, 0, "reconstruction", posterior)
         return out
 
     def start(self, batch: Batch, human, fingers, objects, memory: Any = None) -> tuple[BackboneOutput, Any]:
         """Encode the bimanual past (B, T1, ...); the last step gives the first displacement."""
-        target = None
+        target, posterior = None, None
         if self.training:  # the posterior sees each step's next frame
             target = tuple(torch.cat([x[:, 1:], batch.future(name)[:, :1]], 1)
                            for x, name in ((human, "human"), (objects, "objects")))  # fmt: skip
-        out, state = self._run(batch, human, fingers, objects, target, None, 0, "forecast")
+            posterior = _fed_truth(human, batch.past("human"))
+        out, state = self._run(batch, human, fingers, objects, target, None, 0, "forecast", posterior)
         last = [None if v is None else v[:, -1] for v in (out.objects, out.human, out.fingers, out.features)]
         last = BackboneOutput(*last, auxiliary_loss=out.auxiliary_loss)
         return last, (batch, state, human.shape[1])
@@ -201,11 +222,12 @@ class Mod(nn.Module):
         """Feed one frame (B, ...) at index ``t``; the displacement to frame t + 1."""
         batch, hidden, t = state
         k = t - batch.observed_steps + 1  # the future frame the posterior sees
-        target = None
+        target, posterior = None, None
         if self.training:
             target = (batch.future("human")[:, k : k + 1], batch.future("objects")[:, k : k + 1])
+            posterior = _fed_truth(human, batch.future("human")[:, k - 1])
         out, hidden = self._run(batch, human[:, None], None if fingers is None else fingers[:, None], objects[:, None],
-                                target, hidden, t, "forecast")  # fmt: skip
+                                target, hidden, t, "forecast", posterior)  # fmt: skip
         squeeze = [None if v is None else v[:, 0] for v in (out.objects, out.human, out.fingers, out.features)]
         return BackboneOutput(*squeeze, auxiliary_loss=out.auxiliary_loss), (batch, hidden, t + 1)
 
@@ -226,7 +248,9 @@ class Mod(nn.Module):
         labels = self._labels(batch)
         return torch.cat([v, labels[:, None].expand(B, T, *labels.shape[1:])], -1)
 
-    def _run(self, batch, human, fingers, objects, target, hidden, t0, stage):
+    def _run(self, batch, human, fingers, objects, target, hidden, t0, stage, posterior=None):
+        """Frames (B, T, ...) -> outputs; ``posterior`` (B,) bool: the windows whose z comes from the
+        posterior (training only; the prior's z elsewhere, as the release does)."""
         c = self.config
         B, T, N = objects.shape[:3]
         hidden = hidden or {}
@@ -247,7 +271,8 @@ class Mod(nn.Module):
             kl = 0.5 * (logvar_q - logvar) + (logvar.exp() + (mu - mu_q) ** 2) / (2 * logvar_q.exp()) - 0.5
             real = node_mask[:, None].to(kl.dtype)  # (B, 1, N+2)
             aux = self.kl_weight * (kl.sum(-1) * real).sum() / real.sum()
-            mu, logvar = mu_q, logvar_q
+            use = posterior.view(B, 1, 1, 1) if posterior is not None else True
+            mu, logvar = torch.where(use, mu_q, mu), torch.where(use, logvar_q, logvar)
         z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
         dec, new["decoder"] = self.decoder(v, node_mask, torch.cat([z, progress], -1), hidden.get("decoder"))
         g = self.decoder_out(dec, node_mask[:, None])  # (B, T, N+2, w)
@@ -270,7 +295,7 @@ class Mod(nn.Module):
         body_in = body_in.flatten(2)
         state = hidden.get("body")
         if state is None:
-            state = self.body_init(body_in[:, 0]).view(B, 2, -1).transpose(0, 1).contiguous()
+            state = _initial_state(self.body_init, body_in[:, 0], 2)
         body_h, new["body"] = self.body(body_in, state)  # (B, T, h)
         pose = human.new_zeros(B, T, c.num_joints, c.dims)
         pose = pose.index_copy(2, self.body_index, heads["body"](body_h).unflatten(-1, (-1, c.dims)))
@@ -304,7 +329,7 @@ class Mod(nn.Module):
             x = torch.cat([fingers[:, :, s], edge[:, :, s]], -1)  # (B, T, F_h + ·)
             state = hidden.get(f"fingers{s}")
             if state is None:
-                state = m["init"][s](x[:, 0]).view(B, 2, -1).transpose(0, 1).contiguous()
+                state = _initial_state(m["init"][s], x[:, 0], 2)
             y, new[f"fingers{s}"] = m["gru"][s](x, state)
             outs.append(m["out"][s](y))
         return torch.stack(outs, 2)

@@ -182,3 +182,42 @@ def test_a_few_steps_lower_the_loss(name):
 def test_backbone_attributes():
     assert MTGCN.autoregressive is False and CAHMP.autoregressive and Mod.autoregressive
     assert Mod.samples == 16 and CAHMP.teacher_forcing == Mod.teacher_forcing == 0.6
+
+
+def test_mod_takes_z_from_the_posterior_only_where_fed_true_frames():
+    """As released: teacher-forced windows decode with the posterior's z, the others with the prior's."""
+    cfg = small_config()
+    torch.manual_seed(0)
+    backbone = Mod(cfg).train()
+    with torch.no_grad():  # prior z ≈ -5, posterior z ≈ +5, both with negligible variance
+        for head, mean in ((backbone.prior_head, -5.0), (backbone.posterior_head, 5.0)):
+            head.weight.zero_()
+            head.bias[: backbone.latent] = mean
+            head.bias[backbone.latent :] = -40.0
+    seen = []
+    hook = backbone.decoder.register_forward_pre_hook(lambda m, args: seen.append(args[2][..., : backbone.latent]))
+    batch = batch_for(cfg, batch_size=2)
+    past = [batch.past(name) for name in ("human", "fingers", "objects")]
+    past[0] = past[0].clone()
+    past[0][1] += 1.0  # window 1 is fed a prediction, window 0 the truth
+    _, state = backbone.start(batch, *past)
+    frame = [batch.future(name)[:, 0].clone() for name in ("human", "fingers", "objects")]
+    frame[0][0] += 1.0  # now window 0 is fed a prediction, window 1 the truth
+    backbone.step(state, *frame)
+    hook.remove()
+    z_start, z_step = seen
+    assert (z_start[0] > 4).all() and (z_start[1] < -4).all()
+    assert (z_step[0] < -4).all() and (z_step[1] > 4).all()
+
+
+def test_mod_initial_states_stay_in_the_gru_range():
+    cfg = small_config()
+    torch.manual_seed(0)
+    backbone = Mod(cfg).eval()
+    states = []
+    for gru in (backbone.body, backbone.decoder.gru, backbone.fingers["gru"][0]):
+        gru.register_forward_pre_hook(lambda m, args: states.append(args[1]))
+    batch = batch_for(cfg)
+    with torch.no_grad():  # positions of metres in centimetre units
+        backbone.start(batch, batch.past("human") * 10, batch.past("fingers"), batch.past("objects") * 10)
+    assert len(states) == 3 and all(s.abs().max() <= 1 for s in states)
