@@ -103,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead of --recording/--window: window INDEX of the validation split")
     p.add_argument("--out", required=True, metavar="FILE", help="the .gif to write")
     p.add_argument("--fps", type=int, default=5, help="frames per second (default 5)")
+    p.add_argument("--compare", action="append", metavar="CHECKPOINT",
+                   help="also draw this checkpoint's prediction of the same window, in a panel of its own "
+                        "(repeatable; its data settings must match the first checkpoint's)")
+    p.add_argument("--label", metavar="TEXT", help="panel title of CHECKPOINT (default: from its config, "
+                                                    "e.g. 'omm-pem (OMM + PEM)' or 'w/o OMM + PEM')")
+    p.add_argument("--compare-label", action="append", metavar="TEXT",
+                   help="panel title of each --compare, in order (default: from its config)")
 
     p = command("bench", "measure inference and training speed on this machine")
     try:

@@ -18,7 +18,7 @@ import torch
 
 from .cli import resolve_config
 
-__all__ = ["COMMANDS", "minimal_bench"]
+__all__ = ["COMMANDS", "minimal_bench", "model_label"]
 
 
 def _checkpoint_config(args: argparse.Namespace):
@@ -152,12 +152,50 @@ def forecast(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Window settings that two checkpoints must share to be drawn on the same window.
+_INPUT_KEYS = ("observed", "future", "rate", "scale", "centre", "num_slots", "classes", "bps_points", "bps_radius",
+               "bps_seed", "bps_samples")  # fmt: skip
+
+
+def model_label(config) -> str:
+    """A panel title for a checkpoint: ``omm-pem (OMM + PEM)``, ``w/o OMM + PEM``, ``CAHMP + OMM + PEM``, ..."""
+    modules = {"none": "", "omm": " + OMM", "pem": " + PEM", "omm+pem": " + OMM + PEM"}[config.modules]
+    if config.model_name == "reference":
+        label = "omm-pem (OMM + PEM)" if modules else "w/o OMM + PEM"
+    else:
+        label = {"mtgcn": "MTGCN", "cahmp": "CAHMP", "mod": "Mod"}.get(config.model_name, config.model_name) + modules
+    return label + (", bimanual input" if config.model.bimanual_input else "")
+
+
+def _compared_models(args: argparse.Namespace, config) -> list[tuple[str, torch.nn.Module]]:
+    """The ``--compare`` checkpoints with their labels, checked to read the same windows as ``config``."""
+    from dataclasses import asdict
+
+    from .checkpoint import load_checkpoint
+
+    paths, labels = list(args.compare or []), list(args.compare_label or [])
+    if len(labels) > len(paths):
+        raise ValueError(f"--compare-label: got {len(labels)} labels for {len(paths)} --compare checkpoints")
+    window = asdict(config.data.window)
+    compared = []
+    for k, path in enumerate(paths):
+        model, other, _ = load_checkpoint(path)
+        theirs = asdict(other.data.window)
+        diffs = [f"{key}: {window[key]!r} vs {theirs[key]!r}" for key in _INPUT_KEYS if window[key] != theirs[key]]
+        if diffs:
+            raise ValueError(f"--compare: {path} was trained on other windows than {args.checkpoint} "
+                             f"(data.window {'; '.join(diffs)})")  # fmt: skip
+        compared.append((labels[k] if k < len(labels) else model_label(other), model))
+    return compared
+
+
 def visualize(args: argparse.Namespace) -> int:
     from .data.dataset import collate_windows
     from .data.sources import build_datasets
-    from .viz import render_gif
+    from .viz import render_comparison_gif
 
     model, config = _checkpoint_config(args)
+    compared = _compared_models(args, config)  # before any work: a bad --compare fails fast
     if args.index is not None:
         if args.recording is not None or args.window is not None:
             raise ValueError("--index: give either --index or one of --recording/--window")
@@ -170,12 +208,17 @@ def visualize(args: argparse.Namespace) -> int:
         skeleton = None
     if not str(args.out).lower().endswith(".gif"):
         raise ValueError(f"--out: expected a .gif file, got {args.out}")
-    with torch.no_grad():
-        output = model.eval()(batch)
+    outputs = {}
+    for label, m in [(args.label or (model_label(config) if compared else "prediction"), model), *compared]:
+        while label in outputs:  # two checkpoints of one config: keep both panels apart
+            label += "'"
+        with torch.no_grad():
+            outputs[label] = m.eval()(batch)
     meta = batch.meta[0] if batch.meta else {}
     title = f"{meta.get('sequence', 'window')}  start {meta.get('start', 0):.1f} s, {meta.get('side', '')} arm masked"
-    path = render_gif(batch, output, args.out, fps=args.fps, skeleton=skeleton, title=title)
-    print(f"wrote {path} ({batch.observed_steps + batch.future_steps} frames)")
+    path = render_comparison_gif(batch, outputs, args.out, fps=args.fps, skeleton=skeleton, title=title)
+    print(f"wrote {path} ({batch.observed_steps + batch.future_steps} frames, {1 + len(outputs)} panels: "
+          f"ground truth, {', '.join(outputs)})")  # fmt: skip
     return 0
 
 

@@ -9,7 +9,8 @@
 3. evaluate both best checkpoints on the validation split in the three columns, plus the "w/ GT"
    row (ours driven by the ground-truth motion and contact labels), and write ``results.json``,
    ``results.md`` and ``results.csv`` (:func:`omm_pem.evaluate.write_results`);
-4. render one validation window as ``forecast.gif`` (ours) and ``forecast_ablation.gif``;
+4. render one validation window as ``forecast.gif`` (ours), ``forecast_ablation.gif`` and
+   ``forecast_compare.gif`` (the ground truth, ours and the ablation side by side);
 5. write ``summary.txt`` (command, machine, timings, table) and print the table.
 
 ``results.json`` records the run in ``config``: the command, the machine (CPU, cores, torch
@@ -114,7 +115,7 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     from .data.sources import build_datasets
     from .evaluate import evaluate, write_results
     from .train import train
-    from .viz import render_gif
+    from .viz import render_comparison_gif, render_gif
 
     started, cpu_start = time.perf_counter(), time.process_time()
     command = "omm-pem " + shlex.join(sys.argv[1:]) if Path(sys.argv[0]).name in ("omm-pem", "__main__.py") \
@@ -165,12 +166,15 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     index = pick_window(splits.val)
     batch = collate_windows([splits.val[index]]).to(dev)
     meta = batch.meta[0]
-    gifs = {}
+    gifs, outputs, where = {}, {}, f"{meta['sequence']}, start {meta['start']:.1f} s, {meta['side']} arm masked"
     for row, name in (("ours", "forecast.gif"), ("w/o OMM+PEM", "forecast_ablation.gif")):
         with torch.no_grad():
-            output = models[row].eval()(batch)
-        title = f"{row}: {meta['sequence']}, start {meta['start']:.1f} s, {meta['side']} arm masked"
-        gifs[row] = str(render_gif(batch.to("cpu"), _cpu(output), out / name, skeleton=skeleton, title=title))
+            outputs[row] = _cpu(models[row].eval()(batch))
+        gifs[row] = str(render_gif(batch.to("cpu"), outputs[row], out / name, skeleton=skeleton,
+                                   title=f"{row}: {where}"))  # fmt: skip
+    compare = {"omm-pem (OMM + PEM)": outputs["ours"], "w/o OMM + PEM": outputs["w/o OMM+PEM"]}
+    gifs["compare"] = str(render_comparison_gif(batch.to("cpu"), compare, out / "forecast_compare.gif",
+                                                skeleton=skeleton, title=where))  # fmt: skip
     timings["gif_s"] = time.perf_counter() - tick
     timings["total_s"] = time.perf_counter() - started
 
@@ -185,8 +189,8 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     table = results_table(written["markdown"])
     _write_text(out / "summary.txt", _summary(run, table))
     print(table)
-    print(f"wrote {out} (results.json, results.md, results.csv, forecast.gif, summary.txt) in "
-          f"{timings['total_s'] / 60:.1f} min")  # fmt: skip
+    print(f"wrote {out} (results.json, results.md, results.csv, forecast.gif, forecast_ablation.gif, "
+          f"forecast_compare.gif, summary.txt) in {timings['total_s'] / 60:.1f} min")  # fmt: skip
     return out
 
 

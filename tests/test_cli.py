@@ -127,6 +127,48 @@ def test_visualize_frame_count(workspace, tmp_path, capsys):
         assert gif.n_frames == 4 + 4  # tiny preset: T1 + T2
 
 
+def test_visualize_compares_checkpoints_in_one_gif(workspace, tmp_path, capsys):
+    from PIL import Image
+
+    run_dir = workspace / "run"
+    code, out, _ = run(capsys, "visualize", run_dir / "best.pt", "--compare", run_dir / "last.pt", "--label", "best",
+                       "--compare-label", "last", "--index", "1", "--out", tmp_path / "c.gif")  # fmt: skip
+    assert code == 0 and "8 frames, 3 panels: ground truth, best, last" in out
+    code, _, _ = run(capsys, "visualize", run_dir, "--index", "1", "--out", tmp_path / "one.gif")
+    with Image.open(tmp_path / "c.gif") as compared, Image.open(tmp_path / "one.gif") as single:
+        assert compared.n_frames == single.n_frames == 4 + 4
+        assert compared.size[0] * 2 == single.size[0] * 3  # one panel more
+    code, out, _ = run(capsys, "visualize", run_dir, "--compare", run_dir, "--index", "1", "--out", tmp_path / "d.gif")
+    assert code == 0 and "omm-pem (OMM + PEM), omm-pem (OMM + PEM)'" in out  # default labels, kept apart
+
+
+def test_visualize_compare_errors(workspace, tmp_path, capsys):
+    from omm_pem.checkpoint import read_checkpoint, save_checkpoint
+
+    run_dir = workspace / "run"
+    state = read_checkpoint(run_dir / "best.pt")
+    state["config"]["data"]["window"]["future"] = 5
+    save_checkpoint(state, tmp_path / "other.pt")
+    code, _, err = run(capsys, "visualize", run_dir, "--compare", tmp_path / "other.pt", "--index", "1",
+                       "--out", tmp_path / "x.gif")  # fmt: skip
+    assert_one_line_error(code, err, "--compare", "other.pt", "future: 4 vs 5")
+    code, _, err = run(capsys, "visualize", run_dir, "--compare", run_dir, "--compare-label", "a", "--compare-label",
+                       "b", "--index", "1", "--out", tmp_path / "x.gif")  # fmt: skip
+    assert_one_line_error(code, err, "--compare-label", "2 labels for 1")
+    assert not (tmp_path / "x.gif").exists()
+
+
+def test_model_labels():
+    from omm_pem.config import apply_overrides, preset
+
+    base = preset("tiny")
+    label = lambda *o: cli_commands.model_label(apply_overrides(base, list(o)))  # noqa: E731
+    assert label() == "omm-pem (OMM + PEM)"
+    assert label("modules=none") == "w/o OMM + PEM"
+    assert label("model_name=cahmp") == "CAHMP + OMM + PEM" and label("model_name=mod", "modules=none") == "Mod"
+    assert label("model.bimanual_input=true") == "omm-pem (OMM + PEM), bimanual input"
+
+
 def test_bench_dispatches_to_the_benchmark_module(monkeypatch, capsys):
     import omm_pem.bench as bench
 

@@ -23,7 +23,7 @@ def job(tmp_path_factory):
 def test_job_writes_every_file(job):
     names = {p.name for p in job.iterdir()}
     assert {"results.json", "results.md", "results.csv", "summary.txt", "forecast.gif",
-            "forecast_ablation.gif", "ours", "ablation"} <= names  # fmt: skip
+            "forecast_ablation.gif", "forecast_compare.gif", "ours", "ablation"} <= names  # fmt: skip
     assert {"best.pt", "last.pt", "config.yaml"} <= {p.name for p in (job / "ours").iterdir()}
     files = sorted(p.name for p in (job / "data").glob("*.npz"))
     assert len(files) == 6 and files[0] == "0000_Cut_subject_0_take_0.npz"  # 2 tasks x 3 takes
@@ -65,9 +65,14 @@ def test_results_have_the_three_rows_and_the_run(job):
 def test_gif_frames(job):
     from PIL import Image
 
-    for name in ("forecast.gif", "forecast_ablation.gif"):
+    widths = {}
+    for name in ("forecast.gif", "forecast_ablation.gif", "forecast_compare.gif"):
         with Image.open(job / name) as gif:
             assert gif.n_frames == 4 + 4
+            widths[name] = gif.size[0]
+    assert widths["forecast_compare.gif"] * 2 == widths["forecast.gif"] * 3  # ground truth, ours, ablation
+    files = json.loads((job / "results.json").read_text())["config"]["run"]["gif"]["files"]
+    assert set(files) == {"ours", "w/o OMM+PEM", "compare"}
 
 
 def test_rerun_refuses_and_keeps_the_results(job):

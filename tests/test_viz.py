@@ -1,4 +1,4 @@
-"""The GIF viewer: frame count, tracks in millimetres, contact bars, bodies in 2-D and 3-D, errors."""
+"""The GIF viewer: frame count, tracks in millimetres, contact bars, bodies in 2-D and 3-D, comparisons, errors."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from omm_pem.data.random_batch import random_batch
 from omm_pem.forecast import NOT_CLASSIFIED
 from omm_pem.model import BimanualForecaster, ForecasterConfig
 from omm_pem.skeleton import Skeleton
-from omm_pem.viz import _contact_image, render_gif, window_tracks
+from omm_pem.viz import _contact_image, render_comparison_gif, render_gif, window_tracks
 
 Image = pytest.importorskip("PIL.Image")
 pytest.importorskip("matplotlib")
@@ -75,7 +75,7 @@ def test_contact_bar_colours():
     colours = np.array([[1.0, 0, 0], [0, 1.0, 0]])
     true_c = np.array([[0, -1], [1, -1]])
     pred_c = np.array([[NOT_CLASSIFIED, 1], [0, -1]])
-    image = _contact_image(true_c, pred_c, colours)  # rows: left true, left pred, right true, right pred
+    image = _contact_image([true_c, pred_c], colours)  # rows: left true, left pred, right true, right pred
     assert image.shape == (4, 2, 3)
     np.testing.assert_array_equal(image[0, 0], colours[0])
     np.testing.assert_array_equal(image[0, 1], colours[1])
@@ -105,3 +105,46 @@ def test_errors_leave_earlier_file(tmp_path, batch):
     with pytest.raises(ValueError, match="skeleton"):
         render_gif(batch, out, path, skeleton=Skeleton.bimacs())
     assert path.read_bytes() == b"earlier"
+
+
+def _frames(path) -> list[np.ndarray]:
+    with Image.open(path) as gif:
+        frames = []
+        for k in range(gif.n_frames):
+            gif.seek(k)
+            frames.append(np.asarray(gif.convert("RGB")))
+    return frames
+
+
+def test_comparison_gif_has_a_panel_per_model(tmp_path, batch):
+    ours, ablation = _run(_model(), batch), _run(_model(use_modules=False), batch)
+    single = _frames(render_gif(batch, ours, tmp_path / "one.gif", dpi=40))
+    both = _frames(render_comparison_gif(batch, {"ours": ours, "w/o OMM + PEM": ablation}, tmp_path / "two.gif",
+                                         dpi=40))  # fmt: skip
+    assert len(both) == len(single) == T1 + T2
+    assert both[0].shape[1] * 2 == single[0].shape[1] * 3  # ground truth + two models against ground truth + one
+    # the two model panels draw different predictions: the middle and right thirds of the panel row differ
+    third = both[0].shape[1] // 3
+    top = slice(0, both[0].shape[0] // 2)
+    assert any((f[top, third : 2 * third] != f[top, 2 * third : 3 * third]).any() for f in both)
+
+
+def test_comparison_contact_bars_stack_every_source():
+    colours = np.array([[1.0, 0, 0]])
+    true_c, a, b = np.array([[0, -1]]), np.array([[0, 0]]), np.array([[NOT_CLASSIFIED, -1]])
+    image = _contact_image([true_c, a, b], colours)  # left: true, a, b; right: true, a, b
+    assert image.shape == (6, 1, 3)
+    np.testing.assert_array_equal(image[:3, 0], [colours[0], colours[0], [1.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(image[4, 0], colours[0])
+    assert image[3, 0, 0] == image[5, 0, 0] < 1.0  # no contact: grey
+
+
+def test_comparison_errors(tmp_path, batch):
+    ours = _run(_model(), batch)
+    short = random_batch(2, num_objects=N, bps_size=8, fingers=0, observed=T1, future=T2 + 1, seed=3)
+    longer = _run(BimanualForecaster(ForecasterConfig(**{**_model().config.to_dict(), "future": T2 + 1})).eval(), short)
+    with pytest.raises(ValueError, match="outputs"):
+        render_comparison_gif(batch, {}, tmp_path / "x.gif")
+    with pytest.raises(ValueError, match="T2"):
+        render_comparison_gif(batch, {"ours": ours, "other": longer}, tmp_path / "x.gif")
+    assert not (tmp_path / "x.gif").exists()
