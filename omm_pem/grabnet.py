@@ -31,12 +31,17 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
     Padded objects and rows excluded from the loss must not enter the statistics
     (``grabnet_bps.md`` §4.4); weighting instead of indexing avoids a device synchronisation.
     A batch of one row normalises to the bias and leaves the running statistics alone.
+
+    Without ``row_weight`` (every row counts, as when the caller packed the real objects) and with
+    more than one row, training uses PyTorch's fused batch norm, which saves one tensor for the
+    backward pass instead of the weighted path's several; both give the same statistics
+    (``tests/test_grabnet.py``).
     """
 
     def forward(self, x: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
-        if not self.training:
+        if not self.training or (row_weight is None and x.shape[0] > 1):
             return super().forward(x)
-        if row_weight is None:  # all rows; unlike nn.BatchNorm1d a single row is allowed
+        if row_weight is None:  # a single row; unlike nn.BatchNorm1d this is allowed
             row_weight = x.new_ones(x.shape[0])
         w = row_weight.to(x.dtype)[:, None]  # (R, 1)
         n = w.sum()
@@ -75,12 +80,34 @@ class ResBlock(nn.Module):
         self.skip = None if in_features == out_features else nn.Linear(in_features, out_features)
         self.negative_slope = negative_slope
 
-    def forward(self, x: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        row_weight: torch.Tensor | None = None,
+        extra: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``extra`` (R, Fe): the block's input is ``[x, extra]`` (Fin = Fx + Fe), never built."""
         act = self.negative_slope
-        h = F.leaky_relu(self.bn1(self.fc1(x), row_weight), act)
+        # LeakyReLU with a positive slope runs in place: its backward reads the sign of its output,
+        # so the pre-activation need not be kept.
+        h = F.leaky_relu(self.bn1(_linear(self.fc1, x, extra), row_weight), act, inplace=True)
         h = self.bn2(self.fc2(h), row_weight)
-        skip = x if self.skip is None else F.leaky_relu(self.skip(x), act)
-        return F.leaky_relu(skip + h, act)
+        if self.skip is None:
+            skip = x if extra is None else torch.cat([x, extra], dim=-1)
+        else:
+            skip = F.leaky_relu(_linear(self.skip, x, extra), act, inplace=True)
+        return F.leaky_relu(skip + h, act, inplace=True)
+
+
+def _linear(layer: nn.Linear, x: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
+    """``layer([x, extra])`` as ``W_x x + W_e extra + b``: with gradients, the concatenation would be
+    one more (R, Fx + Fe) tensor kept for the backward pass; without, one product is faster."""
+    if extra is None:
+        return layer(x)
+    if not torch.is_grad_enabled():
+        return layer(torch.cat([x, extra], dim=-1))
+    n = x.shape[-1]
+    return torch.addmm(layer.bias, x, layer.weight[:, :n].t()).addmm_(extra, layer.weight[:, n:].t())
 
 
 class GrabNetRefiner(nn.Module):
@@ -176,7 +203,7 @@ class GrabNetRefiner(nn.Module):
             parts.insert(0, self.bps_norm(bps, row_weight))
         x0 = torch.cat(parts, dim=-1)  # (R, P + cond)
         h = self.block1(x0, row_weight)
-        h = self.block2(torch.cat([x0, h], dim=-1), row_weight)
+        h = self.block2(x0, row_weight, extra=h)  # the input [x0, h] of CoarseNet's second block
         out = self.head(h)  # (R, A·D + F)
         arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
         arm = arm + centroid[:, None]  # back to the input frame

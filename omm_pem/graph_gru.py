@@ -85,6 +85,9 @@ class GraphGRU(nn.Module):
         message (str): ``"dense"`` (default, fast) or ``"pyg"`` (PyG ``EdgeConv`` reference).
         learn_init (bool): initial state g^{-T1-1} = Linear(messages of the first step), as in the
             authors' code; False starts from zeros. Default True.
+        pack_nodes (bool): :meth:`encode` runs the GRU over the real nodes only (padded slots
+            output zeros either way, so this saves their time and memory); False runs every slot,
+            the plain path it is tested against. Default True.
 
     Shape:
         - v: (B, T, E, C) for :meth:`encode`, (B, E, C) for :meth:`step`
@@ -104,11 +107,13 @@ class GraphGRU(nn.Module):
         hidden_channels: int,
         message: str = "dense",
         learn_init: bool = True,
+        pack_nodes: bool = True,
     ) -> None:
         super().__init__()
         if message not in ("dense", "pyg"):
             raise ValueError(f"message: expected 'dense' or 'pyg', got {message!r}")
         self.in_channels, self.hidden_channels, self.message = in_channels, hidden_channels, message
+        self.pack_nodes = pack_nodes
         self.gru = nn.GRU(2 * in_channels, hidden_channels, batch_first=True)
         self.init = nn.Linear(2 * in_channels, hidden_channels) if learn_init else None
         self._conv = None
@@ -165,7 +170,14 @@ class GraphGRU(nn.Module):
         if h is None:
             h = self.initial_state(m[:, 0])
         seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
-        out, last = self.gru(seq, h.reshape(1, B * E, -1))
+        h0 = h.reshape(1, B * E, -1)
+        if self.pack_nodes:  # the real nodes' sequences only, scattered back into zeros
+            rows = node_mask.reshape(-1).nonzero().squeeze(1)  # (R,)
+            out_r, last_r = self.gru(seq.index_select(0, rows), h0.index_select(1, rows))
+            out = out_r.new_zeros(B * E, T, self.hidden_channels).index_copy(0, rows, out_r)
+            last = last_r.new_zeros(1, B * E, self.hidden_channels).index_copy(1, rows, last_r)
+            return out.view(B, E, T, -1).transpose(1, 2), last.view(B, E, -1)
+        out, last = self.gru(seq, h0)
         keep = node_mask[:, None, :, None]
         out = torch.where(keep, out.view(B, E, T, -1).transpose(1, 2), 0.0)  # (B, T, E, H)
         return out, torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)

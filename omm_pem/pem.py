@@ -62,16 +62,14 @@ class ContactClassifier(nn.Module):
         object_mask: torch.Tensor,
     ) -> torch.Tensor:
         B, E, _ = features.shape
-        S = sides.shape[1]
-        s = F.one_hot(sides, 2).to(features.dtype)  # (B, S, 2)
-        x = torch.cat(
-            [
-                torch.cat([features, labels], -1).unsqueeze(1).expand(B, S, E, -1),
-                s.unsqueeze(2).expand(B, S, E, 2),
-            ],
-            dim=-1,
-        )  # (B, S, N+1, F+L+2)
-        logits = self.net(x).squeeze(-1)  # (B, S, N+1)
+        # The first layer on [g_j, l_j, onehot(s)] is W_e [g_j, l_j] + W_s onehot(s) + b: the entity
+        # part is computed once per entity, the side part is a bias per side (column s of W_s), so
+        # the (B, S, N+1, F+L+2) input is never built.
+        first = self.net[0]
+        width = first.in_features - 2
+        entity = F.linear(torch.cat([features, labels], -1), first.weight[:, :width], first.bias)  # (B, N+1, H)
+        side_bias = first.weight[:, width:].t()[sides]  # (B, S, H)
+        logits = self.net[1:](entity.unsqueeze(1) + side_bias.unsqueeze(2)).squeeze(-1)  # (B, S, N+1)
         real = torch.cat([object_mask, object_mask.new_ones(B, 1)], dim=1)  # (B, N+1)
         return logits.masked_fill(~real.unsqueeze(1), float("-inf"))
 

@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from omm_pem import GrabNetRefiner, Skeleton
-from omm_pem.grabnet import MaskedBatchNorm1d
+from omm_pem.grabnet import MaskedBatchNorm1d, ResBlock
 
 SKEL = Skeleton.kit_mmm()
 
@@ -97,3 +97,38 @@ def test_bad_input_names_the_argument():
         phi(context, markers, bps, side.float())
     with pytest.raises(ValueError, match="centre"):
         make_phi("polar")
+
+
+def test_masked_batch_norm_fused_path_matches_weighted_path():
+    """Without row weights training takes the fused kernel; all-ones weights take the weighted
+    path; outputs, gradients and running statistics agree."""
+    torch.manual_seed(1)
+    x = torch.randn(12, 6, requires_grad=True)
+    fused, weighted = MaskedBatchNorm1d(6), MaskedBatchNorm1d(6)
+    out_f = fused(x)
+    out_w = weighted(x, torch.ones(12))
+    torch.testing.assert_close(out_f, out_w)
+    (grad_f,) = torch.autograd.grad((out_f * torch.arange(6.0)).sum(), x)
+    (grad_w,) = torch.autograd.grad((out_w * torch.arange(6.0)).sum(), x)
+    torch.testing.assert_close(grad_f, grad_w)
+    torch.testing.assert_close(fused.running_mean, weighted.running_mean)
+    torch.testing.assert_close(fused.running_var, weighted.running_var)
+    one = MaskedBatchNorm1d(6)
+    torch.testing.assert_close(one(x[:1]), one.bias.expand(1, 6))  # a single row: the bias
+    assert torch.equal(one.running_mean, torch.zeros(6))
+
+
+def test_resblock_split_input_equals_the_concatenation():
+    """ResBlock(x, extra=e) is ResBlock([x, e]) with and without gradients, gradients included."""
+    torch.manual_seed(2)
+    block = ResBlock(7, 5, 4)
+    x, e = torch.randn(6, 3, requires_grad=True), torch.randn(6, 4, requires_grad=True)
+    split = block(x, extra=e)
+    joined = block(torch.cat([x, e], -1))
+    torch.testing.assert_close(split, joined)
+    with torch.no_grad():
+        torch.testing.assert_close(block(x, extra=e), joined)
+    grads = torch.autograd.grad(split.square().sum(), [x, e, block.fc1.weight, block.skip.weight])
+    ref = torch.autograd.grad(joined.square().sum(), [x, e, block.fc1.weight, block.skip.weight])
+    for a, b in zip(grads, ref, strict=True):
+        torch.testing.assert_close(a, b)

@@ -52,6 +52,24 @@ def test_whole_window_encoding_equals_stepping(data):
     torch.testing.assert_close(h, last, rtol=1e-5, atol=1e-6)
 
 
+@given(graphs())
+def test_packed_nodes_equal_every_slot(data):
+    """The fast path (GRU over the real nodes only) against the plain one (every slot), with
+    gradients: same outputs, zeros on padded slots, same parameter gradients."""
+    v, mask = data
+    gru, _ = pair()
+    plain = GraphGRU(5, 7, pack_nodes=False)
+    plain.load_state_dict(gru.state_dict())
+    (a, ha), (b, hb) = gru.encode(v, mask), plain.encode(v, mask)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ha, hb, rtol=1e-5, atol=1e-6)
+    assert torch.equal(a[~mask[:, None].expand_as(a[..., 0])], torch.zeros_like(a[~mask[:, None].expand_as(a[..., 0])]))
+    (a.square().sum() + ha.sum()).backward()
+    (b.square().sum() + hb.sum()).backward()
+    for p, q in zip(gru.parameters(), plain.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-5)
+
+
 @given(graphs(), st.randoms(use_true_random=False))
 def test_permuting_object_slots_permutes_the_output(data, rnd):
     v, mask = data

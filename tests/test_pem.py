@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from omm_pem import PoseEnsembleModule, Skeleton
+from omm_pem.pem import ContactClassifier
 
 SKEL = Skeleton.kit_mmm()
 J, D, K, FEAT, LAB, FINGERS, P = SKEL.num_joints, 3, 4, 12, 5, 19, 16
@@ -166,3 +167,21 @@ def test_bad_input_names_the_argument():
             pem(**{**ok, **change})
     with pytest.raises(ValueError, match="tau"):
         make_pem(tau=0.0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 5), st.integers(1, 2), st.integers(0, 2**16))
+def test_contact_classifier_equals_the_concatenated_input(B, N, S, seed):
+    """φ_c2 adds the side as a bias of its first layer; that is the MLP on [g_j, l_j, onehot(s)]."""
+    g = torch.Generator().manual_seed(seed)
+    clf = ContactClassifier(6, 4, hidden=8)
+    features, labels = torch.randn(B, N + 1, 6, generator=g), torch.randn(B, N + 1, 4, generator=g)
+    sides = torch.randint(0, 2, (B, S), generator=g)
+    mask = torch.rand(B, N, generator=g) < 0.7
+    x = torch.cat([torch.cat([features, labels], -1).unsqueeze(1).expand(B, S, N + 1, 10),
+                   torch.nn.functional.one_hot(sides, 2).float().unsqueeze(2).expand(B, S, N + 1, 2)], -1)
+    plain = clf.net(x).squeeze(-1)
+    real = torch.cat([mask, torch.ones(B, 1, dtype=torch.bool)], 1)[:, None].expand(B, S, N + 1)
+    out = clf(features, labels, sides, mask)
+    torch.testing.assert_close(out[real], plain[real], rtol=1e-5, atol=1e-6)
+    assert torch.isneginf(out[~real]).all()
