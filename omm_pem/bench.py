@@ -36,7 +36,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate"]
+__all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "data_path", "data_path_fresh_process"]
 
 
 def _sync(device: torch.device) -> None:
@@ -57,12 +57,17 @@ def _median_time(fn: Callable[[], Any], device: torch.device, repeats: int, warm
     return statistics.median(times)
 
 
-def matmul_rate(device: torch.device, n: int = 1024, repeats: int = 10) -> float:
-    """This machine's float32 matrix-multiply rate, FLOP/s (2n³ per n × n product)."""
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
-    seconds = _median_time(lambda: torch.mm(a, b), device, repeats, warmup=3)
-    return 2 * n**3 / seconds
+def matmul_rate(device: torch.device, sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int = 10) -> float:
+    """This machine's float32 matrix-multiply rate, FLOP/s: the best over square sizes n of the
+    median rate of n × n products (2n³ FLOPs each). The best, so that a fraction of it is not
+    flattered by a size the library happens to be slow at."""
+    best = 0.0
+    for n in sizes:
+        a = torch.randn(n, n, device=device)
+        b = torch.randn(n, n, device=device)
+        seconds = _median_time(lambda: torch.mm(a, b), device, repeats, warmup=3)  # noqa: B023
+        best = max(best, 2 * n**3 / seconds)
+    return best
 
 
 def _model_and_batch(batch_size: int, device: torch.device, **config):
@@ -134,12 +139,14 @@ def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, 
             "flops_per_sample": counter.get_total_flops() / batch_size}
 
 
-def fast_paths(device: torch.device, repeats: int, warmup: int) -> dict[str, dict[str, float]]:
+def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dict[str, dict[str, float]]:
     """Each fast path against the plain path it replaces, on the same inputs, in this run."""
     from .graph_gru import GraphGRU
+    from .model import ForecasterConfig
 
     out: dict[str, dict[str, float]] = {}
-    B, T, E, C, H = 128, 29, 9, 128, 256
+    c = ForecasterConfig(**config)
+    B, T, E, C, H = 128, c.observed + c.future - 1, c.num_objects + 1, c.node_dim, c.hidden
     v = torch.randn(B, T, E, C, device=device)
     mask = torch.ones(B, E, dtype=torch.bool, device=device)
     mask[: B // 2, 5:8] = False
@@ -160,7 +167,7 @@ def fast_paths(device: torch.device, repeats: int, warmup: int) -> dict[str, dic
         slow = _median_time(lambda: ref.messages(v, mask), device, repeats, warmup)
         out["dense_message_passing"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
 
-    model, batch = _model_and_batch(128, device)
+    model, batch = _model_and_batch(128, device, **config)
     model.eval()
     pem = model.fc_heads.pem
     with torch.inference_mode():
@@ -180,14 +187,14 @@ def fast_paths(device: torch.device, repeats: int, warmup: int) -> dict[str, dic
     return out
 
 
-def peak_train_memory_mb(batch_size: int, device: torch.device) -> float:
+def peak_train_memory_mb(batch_size: int, device: torch.device, **config) -> float:
     """Peak memory of one training step at ``batch_size``, measured in a fresh process."""
     code = (
         "import resource, sys, torch\n"
         "from omm_pem.bench import _model_and_batch, _loss_fn\n"
         f"torch.set_num_threads({torch.get_num_threads()})\n"
         f"device = torch.device({str(device)!r})\n"
-        f"model, batch = _model_and_batch({batch_size}, device)\n"
+        f"model, batch = _model_and_batch({batch_size}, device, **{config!r})\n"
         "loss = _loss_fn(model, device)(model.train()(batch), batch)['total']\n"
         "loss.backward()\n"
         "if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
@@ -195,6 +202,15 @@ def peak_train_memory_mb(batch_size: int, device: torch.device) -> float:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
+
+
+def data_path_fresh_process(quick: bool) -> dict[str, float]:
+    """:func:`data_path` in a fresh interpreter. Parsing rates depend on the state of the process's
+    heap (after the model benchmarks have grown it, ElementTree's many small allocations get
+    cheaper), so the data path is measured where a loader starts: a new process."""
+    code = f"import json; from omm_pem.bench import data_path; print(json.dumps(data_path({quick!r})))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def data_path(quick: bool) -> dict[str, float]:
@@ -217,8 +233,16 @@ def data_path(quick: bool) -> dict[str, float]:
 
 
 def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None = None,
-                  repeats: int | None = None, data: bool = True) -> dict[str, Any]:
-    """Run every measurement; return a flat dict with stable keys (see the module docstring)."""
+                  repeats: int | None = None, data: bool = True,
+                  model: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run every measurement; return a flat dict with stable keys (see the module docstring).
+
+    Args:
+        model (dict | None): :class:`~omm_pem.model.ForecasterConfig` fields that replace the
+            defaults (the paper's model at KIT MoCap sizes), e.g. a preset's widths.
+    """
+    model = dict(model or {})
+    model.pop("use_modules", None)  # the full model and the plain heads are both measured
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
     if threads is not None:
@@ -226,6 +250,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     repeats = repeats or (3 if quick else 7)
     warmup = 1 if quick else 2
     started = time.perf_counter()
+    load_start = os.getloadavg()
     rate = matmul_rate(dev)
     cpu = f"cpu ({platform.processor() or platform.machine()})"
     result: dict[str, Any] = {
@@ -235,28 +260,37 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         "quick": quick,
         "repeats": repeats,
         "matmul_flops_per_s": rate,
+        "model": model,
     }
-    b1 = inference(1, dev, repeats * 3, warmup)
-    b128 = inference(128, dev, repeats, warmup)
+    b1 = inference(1, dev, repeats * 3, warmup, **model)
+    b128 = inference(128, dev, repeats, warmup, **model)
     result.update(infer_b1_ms=b1["seconds"] * 1e3, infer_b128_samples_per_s=b128["samples_per_s"],
                   infer_flops_per_sample=b128["flops_per_sample"])
     for bs in ((128,) if quick else (32, 128)):
-        step = train_step(bs, dev, repeats, warmup)
+        step = train_step(bs, dev, repeats, warmup, **model)
         for key in ("forward", "backward", "optimizer", "step"):
             result[f"train_b{bs}_{key}_ms"] = step[key] * 1e3
         result[f"train_b{bs}_samples_per_s"] = step["samples_per_s"]
         result[f"train_b{bs}_flops_per_sample"] = step["flops_per_sample"]
         result[f"train_b{bs}_flop_fraction"] = step["flops_per_sample"] * bs / step["step"] / rate
         result["parameters"] = step["parameters"]
-    plain = train_step(128, dev, repeats, warmup, use_modules=False)
+    plain = train_step(128, dev, repeats, warmup, use_modules=False, **model)
     result.update(plain_heads_train_b128_samples_per_s=plain["samples_per_s"],
                   plain_heads_train_b128_flops_per_sample=plain["flops_per_sample"],
                   plain_heads_train_b128_flop_fraction=plain["flops_per_sample"] * 128 / plain["step"] / rate,
                   plain_heads_parameters=plain["parameters"])
-    result["train_b128_peak_mb"] = peak_train_memory_mb(128, dev)
-    result["fast_paths"] = fast_paths(dev, repeats, warmup)
+    result["train_b128_peak_mb"] = peak_train_memory_mb(128, dev, **model)
+    result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
     if data:
-        result.update(data_path(quick))
+        result.update(data_path_fresh_process(quick))
+    # Measured again at the end, the higher counts: a machine that got busier mid-run does not
+    # lower the reference the fractions are taken against.
+    end_rate = matmul_rate(dev)
+    if end_rate > rate:
+        result["matmul_flops_per_s"] = end_rate
+        for key in [k for k in result if k.endswith("_flop_fraction")]:
+            result[key] *= rate / end_rate
+    result["load_average_start"], result["load_average_end"] = list(load_start), list(os.getloadavg())
     result["wall_s"] = time.perf_counter() - started
     return result
 
@@ -265,7 +299,8 @@ def format_report(result: dict[str, Any]) -> str:
     """A readable summary of :func:`run_benchmark`'s result."""
     lines = [f"device: {result['device']}  threads: {result['threads']}  torch {result['torch']}  "
              f"matmul rate: {result['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s"]
-    lines.append(f"parameters: {result['parameters']:,} (plain heads {result['plain_heads_parameters']:,})")
+    lines.append(f"parameters: {result['parameters']:,} (plain heads {result['plain_heads_parameters']:,}); "
+                 f"model: {result['model'] or 'the defaults (the paper’s, KIT MoCap sizes)'}")
     lines.append(f"inference: batch 1 {result['infer_b1_ms']:.2f} ms; batch 128 "
                  f"{result['infer_b128_samples_per_s']:.0f} samples/s "
                  f"({result['infer_flops_per_sample'] / 1e6:.1f} MFLOP/sample)")
@@ -288,7 +323,8 @@ def format_report(result: dict[str, Any]) -> str:
         lines.append(f"data: synthetic {result['synthetic_recordings_per_s']:.1f} recordings/s; MMM parse "
                      f"{result['mmm_parse_mb_per_s']:.1f} MB/s (ElementTree {result['elementtree_parse_mb_per_s']:.1f}"
                      f" MB/s); windowing {result['windows_per_s']:.0f} windows/s")
-    lines.append(f"wall time: {result['wall_s']:.0f} s")
+    lines.append(f"load average (1, 5, 15 min): start {result['load_average_start']}, end "
+                 f"{result['load_average_end']}; wall time: {result['wall_s']:.0f} s")
     return "\n".join(lines)
 
 
@@ -303,8 +339,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``omm-pem bench`` with parsed arguments."""
-    result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data)
+    """Run ``omm-pem bench`` with parsed arguments; ``--preset``/``--config``/``--set`` choose the model."""
+    model = None
+    if getattr(args, "set", None) is not None:  # called through ``omm-pem bench``
+        from dataclasses import asdict
+
+        from .cli import resolve_config
+        from .model import ForecasterConfig
+
+        defaults, chosen = asdict(ForecasterConfig()), asdict(resolve_config(args).model)
+        model = {k: v for k, v in chosen.items() if v != defaults[k]}
+    result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data, model=model)
     print(format_report(result))
     if args.json:
         path = Path(args.json)

@@ -1,0 +1,62 @@
+"""``omm-pem bench`` reports every stable key, with sane values, and writes its JSON atomically.
+
+The timings themselves are never asserted: they are what the benchmark measures.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from omm_pem import bench
+from omm_pem.cli import main
+
+TINY = dict(node_dim=8, hidden=8, head_hidden=8, refiner_hidden=8, refiner_width=8, bps_size=16, future=3)
+KEYS = ("device", "threads", "infer_b1_ms", "infer_b128_samples_per_s", "train_b128_samples_per_s",
+        "train_b128_flops_per_sample", "train_b128_flop_fraction", "train_b128_peak_mb",
+        "plain_heads_train_b128_samples_per_s", "mmm_parse_mb_per_s", "elementtree_parse_mb_per_s",
+        "windows_per_s")
+
+
+@pytest.fixture(scope="module")
+def result():
+    return bench.run_benchmark(quick=True, device="cpu", threads=1, repeats=1, model=TINY)
+
+
+def test_every_stable_key_is_reported(result):
+    missing = [k for k in KEYS if k not in result]
+    assert not missing
+    assert result["device"].startswith("cpu") and result["threads"] == 1 and result["model"] == TINY
+    for key in KEYS[2:]:
+        assert result[key] > 0, key
+    assert result["train_b128_forward_ms"] + result["train_b128_backward_ms"] < result["train_b128_step_ms"] + 1e-9
+    assert 0 < result["train_b128_flop_fraction"] < 2
+    assert result["plain_heads_train_b128_flops_per_sample"] < result["train_b128_flops_per_sample"]
+    assert set(result["fast_paths"]) == {"whole_window_encoding", "dense_message_passing",
+                                         "refiner_selected_only_eval", "batched_teacher_forcing"}
+    assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
+    assert "matmul rate" in bench.format_report(result)
+
+
+def test_matmul_rate_counts_two_n_cubed():
+    import torch
+
+    assert bench.matmul_rate(torch.device("cpu"), sizes=(32,), repeats=2) > 1e6
+
+
+def test_cli_writes_json_with_the_chosen_model(tmp_path, monkeypatch, capsys):
+    seen = {}
+
+    def fake(quick, device, threads, repeats, data, model):
+        seen.update(quick=quick, data=data, model=model)
+        return {"fake": 1.0}
+
+    monkeypatch.setattr(bench, "run_benchmark", fake)
+    monkeypatch.setattr(bench, "format_report", lambda result: "report")
+    out = tmp_path / "sub" / "bench.json"
+    code = main(["bench", "--quick", "--no-data", "--set", "model.hidden=32", "--json", str(out)])
+    assert code == 0
+    assert seen == {"quick": True, "data": False, "model": {"hidden": 32}}
+    assert json.loads(out.read_text()) == {"fake": 1.0}
+    assert not [p for p in out.parent.iterdir() if p.name.endswith(".tmp")]
