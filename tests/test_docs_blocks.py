@@ -15,7 +15,8 @@ Conventions for ``docs/*.md`` (the README's Python blocks run in ``tests/test_re
   ``--help``), its values must be of the right type, and its ``--preset`` and ``--set`` must make
   a valid config. Commands are not executed (some train for minutes). A command whose shown
   output is an ``error:`` line may fail its config, but then with the message shown. Inline code
-  with a placeholder in capitals (``omm-pem COMMAND --help``) is skipped.
+  with a placeholder in capitals (``omm-pem COMMAND --help``) is skipped, and inline code that is
+  only a subcommand's name (``omm-pem bench``) must name one that exists.
 """
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ def commands(path: Path) -> list[tuple[str, str, str | None]]:
     prose = FENCE.sub("", text)
     for span in (" ".join(s.split()) for s in re.findall(r"`(omm-pem [^`]*)`", prose)):
         if not re.search(r"\b[A-Z]{3,}\b", span):
-            found += [(f"{path.name}: `{span}`", args, None) for args in _commands_in_shell(span)]
+            # `omm-pem run` in a sentence names the subcommand; only its existence is checked
+            name = " (name)" if len(span.split()) == 2 and not span.split()[1].startswith("-") else ""
+            found += [(f"{path.name}: `{span}`{name}", args, None) for args in _commands_in_shell(span)]
     return found
 
 
@@ -109,6 +112,9 @@ def test_python_blocks_run(page, tmp_path, monkeypatch):
 @pytest.mark.parametrize("where,args,error", ALL_COMMANDS, ids=COMMAND_IDS)
 def test_command_parses(where, args, error, capsys):
     argv = shlex.split(args)
+    if where.endswith(" (name)"):
+        assert argv[0] in _help([], capsys), f"{where}: no such subcommand"
+        return
     if "--help" in argv or "--version" in argv:
         with pytest.raises(SystemExit) as exit_info:
             cli.main(argv)
