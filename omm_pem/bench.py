@@ -187,8 +187,13 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     return out
 
 
-def peak_train_memory_mb(batch_size: int, device: torch.device, **config) -> float:
-    """Peak memory of one training step at ``batch_size``, measured in a fresh process."""
+def peak_train_memory_mb(batch_size: int, device: torch.device, runs: int = 3, **config) -> float:
+    """Peak memory of one training step at ``batch_size``: the median over ``runs`` fresh processes
+    (the peak resident set size on a CPU varies by a few hundred MB with the allocator's luck)."""
+    return statistics.median(_peak_train_memory_once(batch_size, device, **config) for _ in range(runs))
+
+
+def _peak_train_memory_once(batch_size: int, device: torch.device, **config) -> float:
     code = (
         "import resource, sys, torch\n"
         "from omm_pem.bench import _model_and_batch, _loss_fn\n"
@@ -279,7 +284,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                   plain_heads_train_b128_flops_per_sample=plain["flops_per_sample"],
                   plain_heads_train_b128_flop_fraction=plain["flops_per_sample"] * 128 / plain["step"] / rate,
                   plain_heads_parameters=plain["parameters"])
-    result["train_b128_peak_mb"] = peak_train_memory_mb(128, dev, **model)
+    result["train_b128_peak_mb"] = peak_train_memory_mb(128, dev, runs=1 if quick else 3, **model)
     result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
     if data:
         result.update(data_path_fresh_process(quick))

@@ -149,7 +149,7 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
     except ConfigError as exc:
         raise CheckpointError(f"checkpoint: {path} holds an unusable config ({exc})") from None
     if config is not None:
-        diffs = config_differences(architecture(state["config"]), architecture(config.to_dict()))
+        diffs = config_differences(architecture(saved.to_dict()), architecture(config.to_dict()))
         if diffs:
             raise CheckpointError(
                 f"checkpoint: {path} was trained with another model config; differing keys "

@@ -142,7 +142,10 @@ class _Run:
         splits = build_datasets(config)
         self.config = config = fit_model_config(config, splits.train)
         if state is not None:
-            diffs = config_differences(state["config"], config.to_dict(), ignore=RESUMABLE_KEYS)
+            # Through from_dict, a key the saved config predates takes its default instead of
+            # counting as a difference.
+            saved = ExperimentConfig.from_dict(state["config"]).to_dict()
+            diffs = config_differences(saved, config.to_dict(), ignore=RESUMABLE_KEYS)
             if diffs:
                 raise CheckpointError(f"resume: {self.last} was made with another config: {'; '.join(diffs)}")
         if len(splits.val) < ctx.world_size:

@@ -249,3 +249,17 @@ def test_tensorboard_events_written(data_root: Path, tmp_path: Path) -> None:
     pytest.importorskip("torch.utils.tensorboard")
     train(_config(data_root, tmp_path / "run", "train.epochs=1"), progress=False)
     assert list((tmp_path / "run" / "tensorboard").glob("events.*"))
+
+
+def test_checkpoint_from_before_a_config_key_resumes_and_loads(data_root: Path, tmp_path: Path) -> None:
+    """A key added to the config after a run was saved takes its default; it is not a difference."""
+    config = _config(data_root, tmp_path / "old", "train.epochs=1")
+    train(config, progress=False)
+    last = tmp_path / "old" / "last.pt"
+    state = read_checkpoint(last)
+    del state["config"]["data"]["cache_dir"], state["config"]["model"]["pack_objects"]  # an older release's file
+    torch.save(state, last)
+    resumed = train(_config(data_root, tmp_path / "old", "train.epochs=2"), resume=True, progress=False)
+    assert [row["epoch"] for row in resumed.history] == [1, 2]
+    model, _, _ = load_checkpoint(last, config=config)
+    assert model.config.pack_objects
