@@ -186,7 +186,12 @@ def render_comparison_gif(
         outputs (Mapping[str, ForecastOutput]): panel label -> that model's output for ``batch``,
             e.g. ``{"omm-pem (OMM + PEM)": ours, "w/o OMM + PEM": ablation}``.
         path (str | PathLike): the ``.gif`` to write, atomically.
-        index, fps, skeleton, object_names, title, dpi: as in :func:`render_gif`.
+        index (int): which window of the batch.
+        fps (int): frames per second of the animation.
+        skeleton (Skeleton | None): bones and arms; by default from J as in :func:`render_gif`.
+        object_names (list[str] | None): legend names of the real objects (default: the window's).
+        title (str | None): a line above the panels.
+        dpi (int): resolution of the frames.
 
     Returns:
         Path: ``path``; the GIF holds exactly T1 + T2 frames of 1 + len(outputs) panels.
