@@ -4,6 +4,7 @@ Usage::
 
     python docs/scripts/make_results_page.py [--results docs/results.json] [--out docs/results.md]
                                              [--gif img/quick_forecast.gif] [--notes docs/results_notes.md]
+                                             [--compare-gif img/forecast_compare.gif]
 
 The page states how the numbers were made (command, machine, wall time), shows the table in the
 paper's layout (:func:`omm_pem.evaluate.render_results_markdown`), checks the paper's claims
@@ -63,7 +64,7 @@ def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
-def render_page(results: dict, gif: str | None, notes: str | None = None) -> str:
+def render_page(results: dict, gif: str | None, notes: str | None = None, compare_gif: str | None = None) -> str:
     """The Markdown of docs/results.md."""
     run = results.get("config", {}).get("run", {})
     machine, timings = run.get("machine", {}), run.get("timings_s", {})
@@ -121,6 +122,10 @@ def render_page(results: dict, gif: str | None, notes: str | None = None) -> str
                   f"{window.get('side', '?')} arm masked (the window whose masked hand is in contact longest). "
                   "Observed frames show the reconstruction, then the forecast; the bars below compare the "
                   "true and predicted object in contact per hand (white: not classified)."]  # fmt: skip
+    if compare_gif:
+        lines += ["", f"![ground truth, ours and w/o OMM + PEM on the same window]({compare_gif})", "",
+                  "The same window with the ablation beside ours (the job's `forecast_compare.gif`): without the "
+                  "modules no contact is classified, so its bars stay white."]  # fmt: skip
     if notes:
         lines += ["", notes.strip()]
     return "\n".join(lines) + "\n"
@@ -132,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", default=str(here / "results.json"), help="the results.json to render")
     parser.add_argument("--out", default=str(here / "results.md"), help="the page to write")
     parser.add_argument("--gif", default="img/quick_forecast.gif", help="GIF link, relative to the page")
+    parser.add_argument("--compare-gif", default="img/forecast_compare.gif",
+                        help="GIF of ours beside the ablation, relative to the page; left out if the file is missing")
     parser.add_argument("--notes", default=str(here / "results_notes.md"),
                         help="Markdown appended at the end (the analysis of this run), if the file exists")
     args = parser.parse_args(argv)
@@ -139,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     notes = Path(args.notes).read_text(encoding="utf-8") if Path(args.notes).is_file() else None
     out = Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(render_page(results, args.gif, notes), encoding="utf-8")
+    compare = args.compare_gif if (out.parent / args.compare_gif).is_file() else None
+    tmp.write_text(render_page(results, args.gif, notes, compare), encoding="utf-8")
     os.replace(tmp, out)
     print(f"wrote {out}")
     return 0
