@@ -27,8 +27,8 @@ from omm_pem.data import generate_sequence, write_mmm
 from omm_pem.forecast import forecast_recording
 from omm_pem.train import train
 
-#: The model trained when no checkpoint is given: quick widths, two tasks, one epoch of 24 batches.
-DEFAULT = ["data.tasks=[Pour, Stir]", "train.epochs=1", "train.max_batches_per_epoch=24"]
+#: The model trained when no checkpoint is given: the quick preset's widths, two tasks, six epochs.
+DEFAULT = ["data.tasks=[Pour, Stir]", "train.epochs=6"]
 TINY = ["data.tasks=[Pour]", "data.window.stride_s=1.0", "train.epochs=1"]
 
 

@@ -13,8 +13,8 @@ A template for a training script of your own, in four steps:
 For your copy of KIT MoCap, skip step 1 and set ``data.source=kit_mocap`` and
 ``data.root=/path/to/kit_mocap`` (``docs/data_kit_mocap.md``).
 
-Run it: ``python examples/train_synthetic.py`` (a few minutes on a CPU: the quick preset's widths on
-three tasks, two short epochs), or with ``--tiny`` (seconds; what the tests run).
+Run it: ``python examples/train_synthetic.py`` (about two minutes on a CPU: the quick preset's
+widths on three tasks, eight epochs), or with ``--tiny`` (seconds; what the tests run).
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ from omm_pem.evaluate import evaluate
 from omm_pem.pipeline import results_table
 from omm_pem.train import train
 
-#: A few minutes on a CPU: the quick preset's widths, three tasks, two epochs of 24 batches.
-DEFAULT = ["data.tasks=[Cut, Pour, Stir]", "train.epochs=2", "train.max_batches_per_epoch=24"]
+#: About two minutes of one CPU core: the quick preset's widths, three tasks, eight epochs.
+DEFAULT = ["data.tasks=[Cut, Pour, Stir]", "train.epochs=8"]
 #: Seconds: the tiny preset (widths of 16, 4 + 4 frames) on two tasks, a window every second.
 TINY = ["data.tasks=[Cut, Pour]", "data.window.stride_s=1.0", "train.epochs=1"]
 

@@ -30,8 +30,8 @@ from omm_pem.evaluate import evaluate
 from omm_pem.pipeline import results_table
 from omm_pem.train import train
 
-#: A few minutes on a CPU: the quick preset's widths, three tasks, two epochs of 16 batches each.
-DEFAULT = ["data.tasks=[Cut, Pour, Stir]", "train.epochs=2", "train.max_batches_per_epoch=16"]
+#: A few minutes of one CPU core: the quick preset's widths, three tasks, six epochs per model.
+DEFAULT = ["data.tasks=[Cut, Pour, Stir]", "train.epochs=6"]
 #: Seconds: the tiny preset on two tasks, a window every second, one epoch.
 TINY = ["data.tasks=[Cut, Pour]", "data.window.stride_s=1.0", "train.epochs=1"]
 #: Row name -> the switch that makes it.

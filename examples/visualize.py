@@ -32,8 +32,8 @@ from omm_pem.pipeline import pick_window
 from omm_pem.train import train
 from omm_pem.viz import render_comparison_gif, render_gif
 
-#: The models trained when no checkpoint is given: quick widths, two tasks, one epoch of 24 batches.
-DEFAULT = ["data.tasks=[Cut, Pour]", "train.epochs=1", "train.max_batches_per_epoch=24"]
+#: The models trained when no checkpoint is given: the quick preset's widths, two tasks, five epochs.
+DEFAULT = ["data.tasks=[Cut, Pour]", "train.epochs=5"]
 TINY = ["data.tasks=[Cut, Pour]", "data.window.stride_s=1.0", "train.epochs=1"]
 
 
