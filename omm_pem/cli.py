@@ -112,15 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="panel title of each --compare, in order (default: from its config)")
 
     p = command("bench", "measure inference and training speed on this machine")
-    try:
-        from . import bench
-    except ImportError:
-        bench = None
-    if bench is not None and hasattr(bench, "add_arguments"):
-        bench.add_arguments(p)
-    else:
-        p.add_argument("--batch-size", type=int, default=32, help="training batch (default 32)")
-        p.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
+    from . import bench
+
+    bench.add_arguments(p)
 
     p = command("run", "the main job: synthetic data, train ours and the ablation, evaluate, table and GIF")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 from .cli import resolve_config
 
-__all__ = ["COMMANDS", "minimal_bench", "model_label"]
+__all__ = ["COMMANDS", "model_label"]
 
 
 def _checkpoint_config(args: argparse.Namespace):
@@ -224,60 +223,9 @@ def visualize(args: argparse.Namespace) -> int:
 
 # -- bench -------------------------------------------------------------------------------------
 def bench(args: argparse.Namespace) -> int:
-    try:
-        from . import bench as full
-    except ImportError:
-        full = None
-    if full is not None and hasattr(full, "run_from_args"):
-        return int(full.run_from_args(args))
-    result = minimal_bench(resolve_config(args), args.batch_size, args.repeats)
-    print(", ".join(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}" for k, v in result.items()))
-    return 0
+    from . import bench as benchmark
 
-
-def minimal_bench(config, batch_size: int = 32, repeats: int = 5) -> dict[str, float | int]:
-    """Median seconds of inference at batch 1 and of a training step, on random windows.
-
-    A stand-in for :mod:`omm_pem.bench`; sizes are the config's (the KIT MoCap sizes by default).
-    """
-    import statistics
-
-    from .data.random_batch import random_batch
-    from .losses import ForecastLoss
-    from .model.registry import build_model
-
-    m = config.model
-    torch.manual_seed(0)
-    model = build_model(config)
-    sizes = dict(num_joints=m.num_joints, dims=m.dims, fingers=m.fingers, num_objects=m.num_objects,
-                 markers=m.markers, num_classes=m.num_classes, bps_size=m.bps_size, observed=m.observed,
-                 future=m.future, arm_index=torch.tensor(m.arm_index))  # fmt: skip
-    loss_fn = ForecastLoss(torch.tensor(m.arm_index))
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-
-    def timed(fn) -> float:
-        fn()
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - start)
-        return statistics.median(times)
-
-    one, many = random_batch(1, **sizes), random_batch(batch_size, **sizes, seed=1)
-
-    def infer() -> None:
-        with torch.no_grad():
-            model.eval()(one)
-
-    def step() -> None:
-        model.train()
-        optimizer.zero_grad()
-        loss_fn(model(many), many)["total"].backward()
-        optimizer.step()
-
-    return {"parameters": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(),
-            "infer_b1_s": timed(infer), f"train_step_b{batch_size}_s": timed(step)}  # fmt: skip
+    return int(benchmark.run_from_args(args))
 
 
 # -- run ---------------------------------------------------------------------------------------

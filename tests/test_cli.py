@@ -178,14 +178,6 @@ def test_bench_dispatches_to_the_benchmark_module(monkeypatch, capsys):
     assert code == 0 and seen == {"quick": True}
 
 
-def test_minimal_bench_measures_both():
-    from omm_pem.config import apply_overrides, preset
-
-    config = apply_overrides(preset("tiny"), ["model.observed=2", "model.future=2", "model.bps_size=8"])
-    result = cli_commands.minimal_bench(config, batch_size=2, repeats=1)
-    assert result["parameters"] > 0 and result["infer_b1_s"] > 0 and result["train_step_b2_s"] > 0
-
-
 def test_options_before_and_after_the_command_combine(capsys):
     args = cli._merged(cli.build_parser().parse_args(
         ["--set", "train.lr=0.5", "train", "--preset", "tiny", "--set", "train.epochs=3"]))
