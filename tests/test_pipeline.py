@@ -128,3 +128,28 @@ def test_results_page_renders_the_job(job, tmp_path):
     assert len(checks) == 13 and all(holds in (True, False) for *_, holds in checks[:9])
     ours, ablation = rows["ours"]["0:2"]["overall"], rows["w/o OMM+PEM"]["0:2"]["overall"]
     assert dict(((c, col), h) for c, col, *_, h in checks)[("overall: ours < w/o OMM+PEM", "0:2")] == (ours < ablation)
+
+
+def test_results_page_backbone_claims_and_order():
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "docs" / "scripts" / "make_results_page.py"
+    spec = importlib.util.spec_from_file_location("make_results_page", script)
+    page = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(page)
+
+    def row(distractor, overall, human):
+        return {c: {"distractor": distractor, "overall": overall, "human": human} for c in page.COLUMNS}
+
+    rows = {"mtgcn": row(100.0, 50.0, 30.0), "mtgcn+omm+pem": row(5.0, 40.0, 31.0),  # 5 %: holds
+            "cahmp": row(100.0, 60.0, 20.0), "cahmp+omm+pem": row(5.1, 61.0, 19.0),  # neither holds
+            "mod": row(10.0, 70.0, 25.0)}  # no Mod + OMM + PEM row: no claims for Mod
+    checks = page.backbone_claims(rows)
+    assert len(checks) == 12
+    verdict = {(claim.split(":")[0], claim.split(":")[1].split()[0], col): holds for claim, col, *_, holds in checks}
+    assert verdict[("distractor", "MTGCN", "0:2")] and verdict[("overall", "MTGCN", "-1:0")]
+    assert not verdict[("distractor", "CAHMP", "0:2*")] and not verdict[("overall", "CAHMP", "0:2")]
+    order = page.backbone_order(rows)
+    assert order[2].startswith("| -1:0 | MTGCN (50.0) < CAHMP (60.0) < Mod (70.0) | CAHMP (20.0) < Mod (25.0)")
+    assert page.backbone_order({"mtgcn": rows["mtgcn"]}) == []

@@ -60,6 +60,47 @@ def claims(rows: dict) -> list[tuple[str, str, float | None, float | None, str, 
     return out
 
 
+BACKBONES = ("mtgcn", "cahmp", "mod")
+NAMES = {"mtgcn": "MTGCN", "cahmp": "CAHMP", "mod": "Mod"}
+#: The plain backbones from best to worst in the paper's Table 1 (KIT MoCap), the same for the
+#: overall object error and the human error in every column.
+PAPER_ORDER = ("mod", "cahmp", "mtgcn")
+
+
+def backbone_claims(rows: dict) -> list[tuple[str, str, float | None, float | None, str, bool | None]]:
+    """The modules' promise on each backbone (issue 5): with OMM + PEM, distractor error at most
+    5 % of the plain backbone's and lower overall error, in every column. Rows absent: no claims."""
+    out = []
+    for name in BACKBONES:
+        wrapped = f"{name}+omm+pem"
+        if name not in rows or wrapped not in rows:
+            continue
+        tests = (("distractor", "<= 0.05 x", lambda a, b: a <= 0.05 * b), ("overall", "<", lambda a, b: a < b))
+        for key, text, test in tests:
+            for c in COLUMNS:
+                a, ref = _value(rows, wrapped, c, key), _value(rows, name, c, key)
+                holds = None if a is None or ref is None else bool(test(a, ref))
+                claim = f"{key}: {NAMES[name]} + OMM + PEM {'<= 5% of' if key == 'distractor' else '<'} {NAMES[name]}"
+                out.append((claim, c, a, ref, text, holds))
+    return out
+
+
+def backbone_order(rows: dict) -> list[str]:
+    """Markdown lines: the plain backbones ordered by overall and by human error per column, beside
+    the paper's order; empty when a backbone row is missing."""
+    if not all(name in rows for name in BACKBONES):
+        return []
+    paper = " < ".join(NAMES[n] for n in PAPER_ORDER)
+    lines = ["| column | overall, here | human, here | paper (both) |", "|---|---|---|---|"]
+    for c in COLUMNS:
+        cells = []
+        for key in ("overall", "human"):
+            ranked = sorted(BACKBONES, key=lambda n: _value(rows, n, c, key))
+            cells.append(" < ".join(f"{NAMES[n]} ({_value(rows, n, c, key):.1f})" for n in ranked))
+        lines.append(f"| {c} | {cells[0]} | {cells[1]} | {paper} |")
+    return lines
+
+
 def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
@@ -111,9 +152,25 @@ def render_page(results: dict, gif: str | None, notes: str | None = None, compar
               "The claims are relative (ours against the ablation on the same data), so they can be tested "
               "on the synthetic set although its absolute errors are not KIT MoCap's.", "",
               "| claim | column | value | reference | test | holds |", "|---|---|---|---|---|---|"]  # fmt: skip
-    for claim, column, value, ref, test, holds in claims(results["rows"]):
+    for claim, column, value, ref, test, holds in claims(results["rows"]) + backbone_claims(results["rows"]):
         verdict = "n/a" if holds is None else ("yes" if holds else "**no**")
         lines.append(f"| {claim} | {column} | {_fmt(value)} | {_fmt(ref)} | {test} | {verdict} |")
+    order = backbone_order(results["rows"])
+    if order:
+        lines += ["", "### The plain backbones against each other", "",
+                  "Ordered from the lowest error; the paper's Table 1 has Mod < CAHMP < MTGCN for both the "
+                  "overall object error and the human error in every column.", "", *order]
+    backbone_runs = results.get("config", {}).get("backbone_rows", {})
+    if backbone_runs:
+        lines += ["", "### How the backbone rows were made", "",
+                  "Each backbone row is its own training with the `quick` preset on the same synthetic data "
+                  "(one torch thread each, two runs at a time on the 2 cores), evaluated on the same "
+                  "validation windows:", "", "| row | parameters | training (s) | evaluation (s) | command |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for row, info in backbone_runs.items():
+            params = info.get("parameters")
+            lines.append(f"| {row} | {params:,} | {info.get('train_wall_s')} | {info.get('eval_wall_s')} | "
+                         f"`{info.get('command')}` |" if params else f"| {row} | ? | ? | ? | ? |")
     window = run.get("gif", {}).get("window", {})
     if gif:
         lines += ["", "## One validation window", "",
