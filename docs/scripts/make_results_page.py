@@ -22,7 +22,7 @@ from pathlib import Path
 from omm_pem.evaluate import render_results_markdown
 
 COLUMNS = ("-1:0", "0:2", "0:2*")
-BUDGET_S = 20 * 60  # the issue's limit for the quick job on 2 CPU cores
+BUDGET_S = 20 * 60  # the quick job is meant to finish within this on 2 CPU cores
 
 
 def _value(rows: dict, row: str, column: str, key: str) -> float | None:
@@ -135,7 +135,7 @@ def render_page(results: dict, gif: str | None, notes: str | None = None, compar
         lines.append(f"- CPU time of the job's process (all threads): {run['cpu_time_s'] / 60:.1f} min.")
     if total is not None:
         verdict = "within it" if total <= BUDGET_S else "over it"
-        lines.append(f"- Budget: the issue asks the quick job to finish in at most {BUDGET_S // 60} min on 2 CPU "
+        lines.append(f"- Budget: the quick job is meant to finish in at most {BUDGET_S // 60} min on 2 CPU "
                      f"cores; this run took {total / 60:.1f} min of wall time, {verdict}.")  # fmt: skip
     data = run.get("data", {})
     if data:
