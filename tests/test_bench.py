@@ -60,3 +60,21 @@ def test_cli_writes_json_with_the_chosen_model(tmp_path, monkeypatch, capsys):
     assert seen == {"quick": True, "data": False, "model": {"hidden": 32}}
     assert json.loads(out.read_text()) == {"fake": 1.0}
     assert not [p for p in out.parent.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_benchmarks_page_renders_every_section(result, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "docs" / "scripts" / "make_benchmarks_page.py"
+    spec = importlib.util.spec_from_file_location("make_benchmarks_page", script)
+    page = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(page)
+    (tmp_path / "b.json").write_text(json.dumps(result))
+    assert page.main(["--bench", str(tmp_path / "b.json"), "--out", str(tmp_path / "b.md"), "--notes", "none"]) == 0
+    text = (tmp_path / "b.md").read_text()
+    for section in ("## Against the targets", "## Training", "## Inference", "## Fast paths", "## Data path"):
+        assert section in text
+    rows = page.targets(result)
+    assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
+    assert f"{result['infer_b1_ms']:.1f} ms" in text
