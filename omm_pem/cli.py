@@ -57,6 +57,7 @@ def _window_source(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The ``omm-pem`` argument parser with all subcommands."""
     from . import __version__
+    from .config import MODEL_NAMES, MODULES
 
     parser = _Parser(prog="omm-pem", description="Bimanual manipulation forecasting with the Object Motion "
                      "Module and the Pose Ensemble Module.", epilog=_EPILOG)  # fmt: skip
@@ -77,6 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace recordings that already exist in --out")
 
     p = command("train", "train the config's model; writes config.yaml, best.pt, last.pt, metrics.csv")
+    p.add_argument("--model", choices=MODEL_NAMES, metavar="NAME",
+                   help=f"the network: {', '.join(MODEL_NAMES)} (sets model_name; default: the config's)")
+    p.add_argument("--modules", choices=MODULES, metavar="WHICH",
+                   help=f"modules retrofitted: {', '.join(MODULES)} (sets modules; the reference model "
+                        "takes none or omm+pem)")
     p.add_argument("--out", metavar="DIR", help="run folder (sets train.out_dir)")
     p.add_argument("--resume", action="store_true", help="continue the run in the run folder from last.pt")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -138,13 +144,16 @@ def _merged(args: argparse.Namespace) -> argparse.Namespace:
 
 
 def resolve_config(args: argparse.Namespace):
-    """The experiment config of ``args``: preset, then ``--config``, then every ``--set``."""
+    """The experiment config of ``args``: preset, then ``--config``, then every ``--set``, then the
+    shortcuts ``--model`` and ``--modules`` where the subcommand has them."""
     from .config import ExperimentConfig, apply_overrides, load_config, preset
 
     config = preset(args.preset) if args.preset else ExperimentConfig()
     if args.config:
         config = load_config(args.config, base=config)
-    return apply_overrides(config, args.set)
+    shortcuts = [f"{key}={value}" for key, value in (("model_name", getattr(args, "model", None)),
+                                                     ("modules", getattr(args, "modules", None))) if value]
+    return apply_overrides(config, list(args.set or []) + shortcuts)
 
 
 def main(argv: list[str] | None = None) -> int:

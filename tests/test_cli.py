@@ -242,3 +242,21 @@ def test_argparse_errors_are_one_line(capsys):
 def test_debug_shows_the_traceback(tmp_path):
     with pytest.raises(ValueError, match="none.pt"):
         cli.main(["evaluate", str(tmp_path / "none.pt"), "--debug"])
+
+
+def test_model_and_modules_shortcuts(tmp_path, capsys):
+    """``train --model NAME --modules WHICH`` is ``--set model_name=NAME --set modules=WHICH``, applied
+    after every --set; a backbone trains and records its choice, an unknown name is refused."""
+    args = cli._merged(cli.build_parser().parse_args(
+        ["train", "--preset", "tiny", "--set", "modules=none", "--model", "cahmp", "--modules", "omm"]))
+    config = cli.resolve_config(args)
+    assert (config.model_name, config.modules) == ("cahmp", "omm")
+    code, _, _ = run(capsys, "train", *SMALL, "--model", "mtgcn", "--modules", "pem", "--out", tmp_path / "m",
+                     "--no-progress")
+    assert code == 0
+    saved = (tmp_path / "m" / "config.yaml").read_text()
+    assert "model_name: mtgcn" in saved and "modules: pem" in saved
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["train", "--model", "lstm"])
+    assert exit_info.value.code == 2
+    assert "--model" in capsys.readouterr().err
