@@ -187,32 +187,53 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     return out
 
 
-def peak_train_memory_mb(batch_size: int, device: torch.device, runs: int = 3, **config) -> float:
-    """Peak memory of one training step at ``batch_size``: the median over ``runs`` fresh processes
-    (the peak resident set size on a CPU varies by a few hundred MB with the allocator's luck)."""
-    return statistics.median(_peak_train_memory_once(batch_size, device, **config) for _ in range(runs))
+def peak_train_memory_mb(batch_size: int, device: torch.device, runs: int = 5, **config) -> list[float]:
+    """Peak memory of one training step at ``batch_size`` in each of ``runs`` fresh processes (on a
+    CPU the peak resident set size of the same step varies by hundreds of MB between processes)."""
+    return [_peak_train_memory_once(batch_size, device, **config) for _ in range(runs)]
 
 
 def _peak_train_memory_once(batch_size: int, device: torch.device, **config) -> float:
     code = (
-        "import resource, sys, torch\n"
-        "from omm_pem.bench import _model_and_batch, _loss_fn\n"
+        "import torch\n"
+        "from omm_pem.bench import _model_and_batch, _loss_fn, _peak_rss_mb\n"
         f"torch.set_num_threads({torch.get_num_threads()})\n"
         f"device = torch.device({str(device)!r})\n"
         f"model, batch = _model_and_batch({batch_size}, device, **{config!r})\n"
         "loss = _loss_fn(model, device)(model.train()(batch), batch)['total']\n"
         "loss.backward()\n"
         "if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
-        "else: print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+        "else: print(_peak_rss_mb())\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def _peak_rss_mb() -> float:
+    """This process's peak resident set size in MB (2**20 bytes).
+
+    Linux: ``VmHWM`` of ``/proc/self/status``, the high-water mark of this process's own memory.
+    ``getrusage``'s ``ru_maxrss`` is not used there: it carries over the parent's resident size at
+    the ``fork`` that started this interpreter, so a child of a large process reports the parent's.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024  # kB
+    except OSError:
+        pass
+    import resource
+
+    scale = 2**20 if sys.platform == "darwin" else 1024  # bytes on macOS, kB elsewhere
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / scale
+
+
 def data_path_fresh_process(quick: bool) -> dict[str, float]:
-    """:func:`data_path` in a fresh interpreter. Parsing rates depend on the state of the process's
-    heap (after the model benchmarks have grown it, ElementTree's many small allocations get
-    cheaper), so the data path is measured where a loader starts: a new process."""
+    """:func:`data_path` in a fresh interpreter, where a loader starts. Within the benchmark's own
+    process, after the model measurements, the plain ElementTree parse measured 2–3 times faster
+    than in a fresh process (39.8 against 12–15 MB/s on the development machine), while
+    ``parse_mmm`` did not change; a fresh process gives the rates a loader sees."""
     code = f"import json; from omm_pem.bench import data_path; print(json.dumps(data_path({quick!r})))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -284,7 +305,8 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                   plain_heads_train_b128_flops_per_sample=plain["flops_per_sample"],
                   plain_heads_train_b128_flop_fraction=plain["flops_per_sample"] * 128 / plain["step"] / rate,
                   plain_heads_parameters=plain["parameters"])
-    result["train_b128_peak_mb"] = peak_train_memory_mb(128, dev, runs=1 if quick else 3, **model)
+    peaks = peak_train_memory_mb(128, dev, runs=1 if quick else 5, **model)
+    result["train_b128_peak_mb"], result["train_b128_peak_mb_runs"] = statistics.median(peaks), peaks
     result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
     if data:
         result.update(data_path_fresh_process(quick))
@@ -320,7 +342,9 @@ def format_report(result: dict[str, Any]) -> str:
     lines.append(f"plain heads train b128: {result['plain_heads_train_b128_samples_per_s']:.1f} samples/s, "
                  f"{result['plain_heads_train_b128_flops_per_sample'] / 1e6:.1f} MFLOP/sample, "
                  f"{100 * result['plain_heads_train_b128_flop_fraction']:.1f}% of the matmul rate")
-    lines.append(f"peak memory, train b128: {result['train_b128_peak_mb']:.0f} MB")
+    runs = result.get("train_b128_peak_mb_runs", [])
+    lines.append(f"peak memory, train b128: {result['train_b128_peak_mb']:.0f} MB (median of "
+                 f"{len(runs)} processes: {', '.join(f'{r:.0f}' for r in runs)})")
     for name, v in result["fast_paths"].items():
         lines.append(f"fast path {name}: {v['fast_s'] * 1e3:.1f} ms vs {v['plain_s'] * 1e3:.1f} ms plain "
                      f"({v['speedup']:.2f}x)")

@@ -78,7 +78,8 @@ def render_page(b: dict, notes: str | None = None) -> str:
         f"reference rate is this machine's best float32 matrix-multiply rate over n = 512, 1024 and 2048, "
         f"measured at the start and the end of the run: {rate / 1e9:.1f} GFLOP/s.",
         "- Peak memory: the peak resident set size of a fresh process that builds the model and runs one "
-        "batch-128 training step (torch itself included, about 260 MB), median of three processes.",
+        "batch-128 training step (torch itself included, about 260 MB), the median over fresh processes "
+        f"({', '.join(f'{r:.0f}' for r in b.get('train_b128_peak_mb_runs', []))} MB).",
         "", "## Against the targets", "", "| target | measured | reference | met |", "|---|---|---|---|",
     ]  # fmt: skip
     for target, measured, ref, met in targets(b):
