@@ -352,8 +352,8 @@ def format_report(result: dict[str, Any]) -> str:
         lines.append(f"data: synthetic {result['synthetic_recordings_per_s']:.1f} recordings/s; MMM parse "
                      f"{result['mmm_parse_mb_per_s']:.1f} MB/s (ElementTree {result['elementtree_parse_mb_per_s']:.1f}"
                      f" MB/s); windowing {result['windows_per_s']:.0f} windows/s")
-    lines.append(f"load average (1, 5, 15 min): start {result['load_average_start']}, end "
-                 f"{result['load_average_end']}; wall time: {result['wall_s']:.0f} s")
+    start, end = ([round(x, 2) for x in result[k]] for k in ("load_average_start", "load_average_end"))
+    lines.append(f"load average (1, 5, 15 min): start {start}, end {end}; wall time: {result['wall_s']:.0f} s")
     return "\n".join(lines)
 
 
