@@ -86,8 +86,9 @@ class GraphGRU(nn.Module):
         learn_init (bool): initial state g^{-T1-1} = Linear(messages of the first step), as in the
             authors' code; False starts from zeros. Default True.
         pack_nodes (bool): :meth:`encode` runs the GRU over the real nodes only (padded slots
-            output zeros either way, so this saves their time and memory); False runs every slot,
-            the plain path it is tested against. Default True.
+            output zeros either way, so this saves their time and memory) at the price of one
+            device synchronisation per call (counting them); False runs every slot, the plain path
+            it is tested against. Default True.
 
     Shape:
         - v: (B, T, E, C) for :meth:`encode`, (B, E, C) for :meth:`step`
