@@ -370,13 +370,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``omm-pem bench`` with parsed arguments; ``--preset``/``--config``/``--set`` choose the model."""
     model = None
-    if getattr(args, "set", None) is not None:  # called through ``omm-pem bench``
+    if hasattr(args, "preset"):  # called through ``omm-pem bench``, with the experiment options
         from dataclasses import asdict
 
         from .cli import resolve_config
         from .model import ForecasterConfig
 
-        defaults, chosen = asdict(ForecasterConfig()), asdict(resolve_config(args).model)
+        config = resolve_config(args)
+        window = config.data.window  # the sizes the data would give the model (fit_model_config)
+        chosen = asdict(config.model) | {"bps_size": window.bps_points, "observed": window.observed,
+                                         "future": window.future, "num_objects": window.num_slots}
+        defaults = asdict(ForecasterConfig())
         model = {k: v for k, v in chosen.items() if v != defaults[k]}
     result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data, model=model)
     print(format_report(result))

@@ -60,6 +60,9 @@ def test_cli_writes_json_with_the_chosen_model(tmp_path, monkeypatch, capsys):
     assert seen == {"quick": True, "data": False, "model": {"hidden": 32}}
     assert json.loads(out.read_text()) == {"fake": 1.0}
     assert not [p for p in out.parent.iterdir() if p.name.endswith(".tmp")]
+    assert main(["bench", "--quick", "--preset", "quick"]) == 0  # a preset alone chooses the model too
+    assert seen["model"]["hidden"] == 128 and seen["model"]["bps_size"] == 256
+    assert main(["bench"]) == 0 and seen["model"] == {}  # the defaults: the paper's model
 
 
 def test_benchmarks_page_renders_every_section(result, tmp_path):
