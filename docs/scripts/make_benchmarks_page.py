@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
+
+from omm_pem._atomic import atomic_write
 
 #: Figures for the authors' public implementation (about 3.0 M parameters) on a machine of the
 #: kind the benchmark ran on (2 cores, torch 2.13 CPU, 2 threads). Not measured by this project.
@@ -132,9 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     bench = json.loads(Path(args.bench).read_text(encoding="utf-8"))
     notes = Path(args.notes).read_text(encoding="utf-8") if Path(args.notes).is_file() else None
     out = Path(args.out)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(render_page(bench, notes), encoding="utf-8")
-    os.replace(tmp, out)
+    text = render_page(bench, notes)
+    atomic_write(out, lambda handle: handle.write(text))
     print(f"wrote {out}")
     return 0
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
+from omm_pem._atomic import atomic_write
 from omm_pem.evaluate import render_results_markdown
 
 COLUMNS = ("-1:0", "0:2", "0:2*")
@@ -202,10 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     results = json.loads(Path(args.results).read_text(encoding="utf-8"))
     notes = Path(args.notes).read_text(encoding="utf-8") if Path(args.notes).is_file() else None
     out = Path(args.out)
-    tmp = out.with_name(f".{out.name}.tmp")
     compare = args.compare_gif if (out.parent / args.compare_gif).is_file() else None
-    tmp.write_text(render_page(results, args.gif, notes, compare), encoding="utf-8")
-    os.replace(tmp, out)
+    text = render_page(results, args.gif, notes, compare)
+    atomic_write(out, lambda handle: handle.write(text))
     print(f"wrote {out}")
     return 0
 
