@@ -373,13 +373,13 @@ def run_from_args(args: argparse.Namespace) -> int:
     if hasattr(args, "preset"):  # called through ``omm-pem bench``, with the experiment options
         from dataclasses import asdict
 
+        from .checkpoint import architecture
         from .cli import resolve_config
         from .model import ForecasterConfig
 
         config = resolve_config(args)
-        window = config.data.window  # the sizes the data would give the model (fit_model_config)
-        chosen = asdict(config.model) | {"bps_size": window.bps_points, "observed": window.observed,
-                                         "future": window.future, "num_objects": window.num_slots}
+        # the model fields, with the sizes the data window fixes (BPS points, frames, slots, classes)
+        chosen = asdict(config.model) | architecture(config.to_dict())["model"]
         defaults = asdict(ForecasterConfig())
         model = {k: v for k, v in chosen.items() if v != defaults[k]}
     result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data, model=model)

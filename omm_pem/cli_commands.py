@@ -158,11 +158,13 @@ _INPUT_KEYS = ("observed", "future", "rate", "scale", "centre", "num_slots", "cl
 
 def model_label(config) -> str:
     """A panel title for a checkpoint: ``omm-pem (OMM + PEM)``, ``w/o OMM + PEM``, ``CAHMP + OMM + PEM``, ..."""
+    from .evaluate import ROW_TITLES  # the results tables' names of the backbones
+
     modules = {"none": "", "omm": " + OMM", "pem": " + PEM", "omm+pem": " + OMM + PEM"}[config.modules]
     if config.model_name == "reference":
         label = "omm-pem (OMM + PEM)" if modules else "w/o OMM + PEM"
     else:
-        label = {"mtgcn": "MTGCN", "cahmp": "CAHMP", "mod": "Mod"}.get(config.model_name, config.model_name) + modules
+        label = ROW_TITLES.get(config.model_name, config.model_name) + modules
     return label + (", bimanual input" if config.model.bimanual_input else "")
 
 

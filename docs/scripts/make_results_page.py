@@ -19,6 +19,7 @@ import json
 from pathlib import Path
 
 from omm_pem._atomic import atomic_write
+from omm_pem.evaluate import ROW_TITLES as NAMES
 from omm_pem.evaluate import render_results_markdown
 
 COLUMNS = ("-1:0", "0:2", "0:2*")
@@ -61,7 +62,6 @@ def claims(rows: dict) -> list[tuple[str, str, float | None, float | None, str, 
 
 
 BACKBONES = ("mtgcn", "cahmp", "mod")
-NAMES = {"mtgcn": "MTGCN", "cahmp": "CAHMP", "mod": "Mod"}
 #: The plain backbones from best to worst in the paper's Table 1 (KIT MoCap), the same for the
 #: overall object error and the human error in every column.
 PAPER_ORDER = ("mod", "cahmp", "mtgcn")
