@@ -8,13 +8,19 @@ output is the arm of side s rather than the hand:
     \hat{y}_{\Phi,s,i} = \Phi([y \circ m,\ x_i,\ \mathrm{BPS}_i,\ s])            \quad (7, 15)
 
 The network is CoarseNet's decoder without z: ``X0 = [BN(BPS_i), condition]``, two residual blocks,
-the second seeing ``X0`` again, and a linear head. Its input is object-centric: the kept joints of
+the second seeing ``X0`` again, and a linear head. An object's BPS is the same in every row that
+refines it (every frame, both sides), so the refiner can take the BPS as a table of U rows with an
+index: each first-layer product ``W_bps BN(BPS)`` is then computed once per table row and gathered,
+and the BatchNorm statistics weight each table row by how often it is used, which gives the
+statistics of the repeated rows exactly. Its input is object-centric: the kept joints of
 ``y ∘ m`` and the object's markers are expressed relative to the object's centroid c_i, and c_i is
 added back to the predicted arm, so translating the pose and the object by a vector translates the
 refined arm by the same vector (``tests/test_grabnet.py``).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -24,12 +30,18 @@ from ._checks import check_dims, check_long
 
 __all__ = ["GrabNetRefiner", "ResBlock", "MaskedBatchNorm1d"]
 
+#: One block of a layer's input columns: an (R, F) tensor, or ``(table, index)`` for the rows
+#: ``table[index]`` of a (U, F) table, whose product with the weight is then taken once per table row.
+Part = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+
 
 class MaskedBatchNorm1d(nn.BatchNorm1d):
-    """BatchNorm1d whose training statistics come from the rows with ``row_weight`` 1 only.
+    """BatchNorm1d whose training statistics weight each row by ``row_weight`` (R,) ≥ 0.
 
-    Padded objects and rows excluded from the loss must not enter the statistics
-    (``grabnet_bps.md`` §4.4); weighting instead of indexing avoids a device synchronisation.
+    A 0/1 weight is a mask: padded objects and rows excluded from the loss must not enter the
+    statistics (``grabnet_bps.md`` §4.4), and weighting instead of indexing avoids a device
+    synchronisation. An integer weight counts a row that many times, so a table of distinct rows
+    with their use counts has the statistics of the repeated rows.
     A batch of one row normalises to the bias and leaves the running statistics alone.
 
     Without ``row_weight`` (every row counts, as when the caller packed the real objects) and with
@@ -80,34 +92,56 @@ class ResBlock(nn.Module):
         self.skip = None if in_features == out_features else nn.Linear(in_features, out_features)
         self.negative_slope = negative_slope
 
-    def forward(
-        self,
-        x: torch.Tensor,
-        row_weight: torch.Tensor | None = None,
-        extra: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """``extra`` (R, Fe): the block's input is ``[x, extra]`` (Fin = Fx + Fe), never built."""
+    def forward(self, x: torch.Tensor | Sequence[Part], row_weight: torch.Tensor | None = None) -> torch.Tensor:
+        """``x``: the (R, Fin) input, or its column blocks in order (see :data:`Part`), never joined
+        while gradients are recorded (the joined input would be one more tensor kept for backward)."""
         act = self.negative_slope
         # LeakyReLU with a positive slope runs in place: its backward reads the sign of its output,
         # so the pre-activation need not be kept.
-        h = F.leaky_relu(self.bn1(_linear(self.fc1, x, extra), row_weight), act, inplace=True)
+        h = F.leaky_relu(self.bn1(_linear(self.fc1, x), row_weight), act, inplace=True)
         h = self.bn2(self.fc2(h), row_weight)
         if self.skip is None:
-            skip = x if extra is None else torch.cat([x, extra], dim=-1)
+            skip = _join(x)
         else:
-            skip = F.leaky_relu(_linear(self.skip, x, extra), act, inplace=True)
+            skip = F.leaky_relu(_linear(self.skip, x), act, inplace=True)
         return F.leaky_relu(skip + h, act, inplace=True)
 
 
-def _linear(layer: nn.Linear, x: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
-    """``layer([x, extra])`` as ``W_x x + W_e extra + b``: with gradients, the concatenation would be
-    one more (R, Fx + Fe) tensor kept for the backward pass; without, one product is faster."""
-    if extra is None:
-        return layer(x)
-    if not torch.is_grad_enabled():
-        return layer(torch.cat([x, extra], dim=-1))
-    n = x.shape[-1]
-    return torch.addmm(layer.bias, x, layer.weight[:, :n].t()).addmm_(extra, layer.weight[:, n:].t())
+def _join(parts: torch.Tensor | Sequence[Part]) -> torch.Tensor:
+    """The (R, Fin) input that the column blocks stand for."""
+    if isinstance(parts, torch.Tensor):
+        return parts
+    blocks = [p if isinstance(p, torch.Tensor) else p[0].index_select(0, p[1]) for p in parts]
+    return blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=-1)
+
+
+def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Tensor:
+    """``layer`` applied to the input that ``parts`` stand for, as ``b + sum_k W_k part_k``.
+
+    A ``(table, index)`` block costs one product per table row, gathered to the R rows. Plain blocks
+    are multiplied in place of their concatenation while gradients are recorded; without gradients
+    they are joined, as one product is faster.
+    """
+    if isinstance(parts, torch.Tensor):
+        return layer(parts)
+    width = sum(p.shape[-1] if isinstance(p, torch.Tensor) else p[0].shape[-1] for p in parts)
+    if width != layer.in_features:
+        raise ValueError(f"x: expected {layer.in_features} input columns in all, got {width}")
+    plain = [p for p in parts if isinstance(p, torch.Tensor)]
+    if not torch.is_grad_enabled() and len(plain) == len(parts):
+        return layer(torch.cat(plain, dim=-1))
+    out, gathered, start = None, [], 0
+    for part in parts:
+        table = part if isinstance(part, torch.Tensor) else part[0]
+        w = layer.weight[:, start : start + table.shape[-1]].t()
+        start += table.shape[-1]
+        if isinstance(part, torch.Tensor):
+            out = torch.addmm(layer.bias, part, w) if out is None else out.addmm_(part, w)
+        else:
+            gathered.append(torch.mm(table, w).index_select(0, part[1]))  # (U, out) -> (R, out)
+    for g in gathered:
+        out = g + layer.bias if out is None else out.add_(g)
+    return out
 
 
 class GrabNetRefiner(nn.Module):
@@ -130,7 +164,8 @@ class GrabNetRefiner(nn.Module):
     Shape:
         - context: (R, J, D), the pose y; the joints of both arms are ignored (masked with m)
         - markers: (R, K, D), the object x_i
-        - bps: (R, P), or None when ``bps_size == 0``
+        - bps: (R, P), or a (U, P) table with ``bps_index``; None when ``bps_size == 0``
+        - bps_index: (R,) long in [0, U) or None: row r uses ``bps[bps_index[r]]``
         - side: (R,) long, 0 left / 1 right
         - label: (R, label_dim) or None
         - row_weight: (R,) in {0, 1} or None, rows that enter the BatchNorm statistics
@@ -189,9 +224,10 @@ class GrabNetRefiner(nn.Module):
         side: torch.Tensor,
         label: torch.Tensor | None = None,
         row_weight: torch.Tensor | None = None,
+        bps_index: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Refine the arm of ``side`` for each row; see the class docstring for shapes."""
-        self._check(context, markers, bps, side, label)
+        self._check(context, markers, bps, side, label, bps_index)
         centroid = self._centroid(markers)  # (R, D)
         kept = self.keep[:, None]  # (J, 1)
         local_pose = torch.where(kept, context - centroid[:, None], 0.0)  # (R, J, D)
@@ -199,11 +235,17 @@ class GrabNetRefiner(nn.Module):
         parts = [local_pose.flatten(1), local_markers.flatten(1), F.one_hot(side, 2).to(context.dtype)]
         if self.label_dim:
             parts.append(label)
-        if self.bps_norm is not None:
-            parts.insert(0, self.bps_norm(bps, row_weight))
-        x0 = torch.cat(parts, dim=-1)  # (R, P + cond)
-        h = self.block1(x0, row_weight)
-        h = self.block2(x0, row_weight, extra=h)  # the input [x0, h] of CoarseNet's second block
+        if self.bps_norm is None or bps_index is None:
+            if self.bps_norm is not None:
+                parts.insert(0, self.bps_norm(bps, row_weight))
+            x0: list[Part] = [torch.cat(parts, dim=-1)]  # X0, (R, P + cond)
+        else:  # X0 as column blocks: a table row per object, weighted by its use in the statistics
+            uses = bps.new_zeros(bps.shape[0]).index_add_(
+                0, bps_index, bps.new_ones(bps_index.shape) if row_weight is None else row_weight.to(bps.dtype)
+            )  # (U,)
+            x0 = [(self.bps_norm(bps, uses), bps_index), torch.cat(parts, dim=-1)]
+        h = self.block1(x0[0] if len(x0) == 1 else x0, row_weight)
+        h = self.block2([*x0, h], row_weight)  # the input [X0, h] of CoarseNet's second block
         out = self.head(h)  # (R, A·D + F)
         arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
         arm = arm + centroid[:, None]  # back to the input frame
@@ -217,7 +259,7 @@ class GrabNetRefiner(nn.Module):
             return centroid * centroid.new_tensor([1.0, 1.0, 0.0])
         return centroid
 
-    def _check(self, context, markers, bps, side, label) -> None:
+    def _check(self, context, markers, bps, side, label, bps_index=None) -> None:
         check_dims("context", context, 3, "(R, J, D)", last=self.dims)
         if context.shape[1] != self.num_joints:
             raise ValueError(f"context: expected (R, {self.num_joints}, {self.dims}), got {tuple(context.shape)}")
@@ -229,7 +271,11 @@ class GrabNetRefiner(nn.Module):
             if bps is None:
                 raise ValueError(f"bps: expected a (R, {self.bps_size}) tensor, got None")
             check_dims("bps", bps, 2, "(R, P)", last=self.bps_size)
-            if bps.shape[0] != R:
+            if bps_index is not None:
+                check_long("bps_index", bps_index, 1, "(R,)")
+                if bps_index.shape[0] != R:
+                    raise ValueError(f"bps_index: expected {R} rows like context, got {bps_index.shape[0]}")
+            elif bps.shape[0] != R:
                 raise ValueError(f"bps: expected {R} rows like context, got {bps.shape[0]}")
         check_long("side", side, 1, "(R,)")
         if side.shape[0] != R:

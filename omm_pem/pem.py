@@ -131,7 +131,9 @@ class PoseEnsembleModule(nn.Module):
         - object_mask: (B, N) bool
         - sides: (B, S) long, sides to refine, applied in order (S = 1 or 2)
         - base_pose / previous_pose / context_pose: (B, J, D); base_fingers / previous_fingers: (B, 2, F_h)
-        - bps: (B, N, P)
+        - bps: (B, N, P), or (B', N, P) with ``bps_index``
+        - bps_index: (B,) long in [0, B') or None: row b uses ``bps[bps_index[b]]``, so rows that
+          share objects (the frames of one window) share one BPS and Φ's products with it
         - contact_override: (B, S) long in [0, N] (N = no contact), the "w/ GT" selection
         - output: :class:`PEMOutput`
 
@@ -199,13 +201,14 @@ class PoseEnsembleModule(nn.Module):
         bps: torch.Tensor | None = None,
         contact_override: torch.Tensor | None = None,
         selected_only: bool | None = None,
+        bps_index: torch.Tensor | None = None,
     ) -> PEMOutput:
         """Decode, classify contact, refine and select; see the class docstring for shapes.
 
         ``selected_only`` defaults to ``not self.training and self.selected_in_eval``: Φ then runs
         for the selected object of each side only, and ``refined`` is None.
         """
-        self._check(features, labels, objects, object_mask, sides, base_pose, contact_override)
+        self._check(features, labels, objects, object_mask, sides, base_pose, contact_override, bps, bps_index)
         if base_pose is None:
             base_pose, base_fingers = self.decode(features[:, -1], previous_pose, previous_fingers)
         context = base_pose if context_pose is None else context_pose
@@ -217,10 +220,10 @@ class PoseEnsembleModule(nn.Module):
         if selected_only:
             refined_all = None
             chosen = beta.argmax(-1)  # (B, S)
-            arms = self._refine_selected(context, objects, bps, sides, chosen, object_mask)
+            arms = self._refine_selected(context, objects, bps, sides, chosen, bps_index)
             arms = torch.where((chosen < N)[..., None], arms, 0.0)  # (B, S, A·D + F)
         else:
-            refined_all = self.refine_all(context, objects, bps, sides, object_mask)  # (B, S, N, ·)
+            refined_all = self.refine_all(context, objects, bps, sides, object_mask, bps_index)  # (B, S, N, ·)
             arms = torch.einsum("bsn,bsna->bsa", beta[..., :N], refined_all)
         exact = selected_only or not self.training or contact_override is not None
         pose, fingers = base_pose, base_fingers
@@ -266,8 +269,13 @@ class PoseEnsembleModule(nn.Module):
         bps: torch.Tensor | None,
         sides: torch.Tensor,
         object_mask: torch.Tensor,
+        bps_index: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Φ for every (side, object) pair in one batched call, (B, S, N, A·D + F)."""
+        """Φ for every (side, object) pair in one batched call, (B, S, N, A·D + F).
+
+        Φ reads the BPS as a table of (B'·N) rows, one per object, so its first-layer products
+        with the BPS are taken once per object rather than once per (row, side) pair.
+        """
         B, N = object_mask.shape
         S = sides.shape[1]
         rows = object_mask.unsqueeze(1).expand(B, S, N).reshape(-1)  # (B·S·N,)
@@ -281,9 +289,12 @@ class PoseEnsembleModule(nn.Module):
             weight = None
         else:
             weight = rows
+        table = table_index = None
+        if bps is not None:
+            table = bps.flatten(0, 1)  # (B'·N, P)
+            table_index = (b_idx if bps_index is None else bps_index[b_idx]) * N + n_idx
         refined = self.refiner(
-            context[b_idx], objects[b_idx, n_idx], None if bps is None else bps[b_idx, n_idx], s_val,
-            row_weight=weight,
+            context[b_idx], objects[b_idx, n_idx], table, s_val, row_weight=weight, bps_index=table_index
         )
         if self.pack_objects:
             out = out.index_copy(0, keep, refined)
@@ -291,15 +302,14 @@ class PoseEnsembleModule(nn.Module):
             out = torch.where(rows[:, None], refined, 0.0)
         return out.view(B, S, N, -1)
 
-    def _refine_selected(self, context, objects, bps, sides, chosen, object_mask) -> torch.Tensor:
+    def _refine_selected(self, context, objects, bps, sides, chosen, bps_index) -> torch.Tensor:
         B, S = chosen.shape
         N = objects.shape[1]
         b_idx = torch.arange(B, device=chosen.device).view(B, 1).expand(B, S).reshape(-1)
         n_idx = chosen.clamp(max=N - 1).reshape(-1)
-        refined = self.refiner(
-            context[b_idx], objects[b_idx, n_idx], None if bps is None else bps[b_idx, n_idx],
-            sides.reshape(-1),
-        )
+        if bps is not None:
+            bps = bps[b_idx if bps_index is None else bps_index[b_idx], n_idx]  # (B·S, P)
+        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1))
         return refined.view(B, S, -1)
 
     def _apply_side(self, pose, fingers, side, arm, no_contact, exact):
@@ -322,7 +332,8 @@ class PoseEnsembleModule(nn.Module):
             fingers = fingers.scatter(1, fidx, new_f)
         return pose, fingers
 
-    def _check(self, features, labels, objects, object_mask, sides, base_pose, contact_override):
+    def _check(self, features, labels, objects, object_mask, sides, base_pose, contact_override, bps=None,
+               bps_index=None):
         check_dims("features", features, 3, "(B, N+1, F)", last=self.feature_dim)
         check_dims("labels", labels, 3, "(B, N+1, L)", last=self.label_dim)
         check_dims("objects", objects, 4, "(B, N, K, D)", last=self.dims)
@@ -339,6 +350,18 @@ class PoseEnsembleModule(nn.Module):
             raise ValueError(
                 f"base_pose: expected ({B}, {self.num_joints}, {self.dims}), got {tuple(base_pose.shape)}"
             )
+        if bps is not None:
+            check_dims("bps", bps, 3, "(B, N, P)")
+            if bps_index is None and bps.shape[:2] != (B, N):
+                raise ValueError(f"bps: expected ({B}, {N}, P) like object_mask, got {tuple(bps.shape)}")
+            if bps.shape[1] != N:
+                raise ValueError(f"bps: expected N = {N} objects like object_mask, got {tuple(bps.shape)}")
+        if bps_index is not None:
+            check_long("bps_index", bps_index, 1, "(B,)")
+            if bps_index.shape[0] != B:
+                raise ValueError(f"bps_index: expected B = {B} rows like object_mask, got {tuple(bps_index.shape)}")
+            if bps is None:
+                raise ValueError("bps_index: given, but bps is None")
         if contact_override is not None and contact_override.shape != sides.shape:
             raise ValueError(
                 f"contact_override: expected shape {tuple(sides.shape)} like sides, got {tuple(contact_override.shape)}"

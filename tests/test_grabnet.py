@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from hypothesis import given
@@ -118,17 +120,52 @@ def test_masked_batch_norm_fused_path_matches_weighted_path():
     assert torch.equal(one.running_mean, torch.zeros(6))
 
 
-def test_resblock_split_input_equals_the_concatenation():
-    """ResBlock(x, extra=e) is ResBlock([x, e]) with and without gradients, gradients included."""
+def test_resblock_column_blocks_equal_the_concatenation():
+    """ResBlock([x, (table, index), e]) is ResBlock(cat[x, table[index], e]), with and without
+    gradients, gradients included: the blocks only change how the first products are taken."""
     torch.manual_seed(2)
-    block = ResBlock(7, 5, 4)
+    block = ResBlock(9, 5, 4)
     x, e = torch.randn(6, 3, requires_grad=True), torch.randn(6, 4, requires_grad=True)
-    split = block(x, extra=e)
-    joined = block(torch.cat([x, e], -1))
+    table, index = torch.randn(3, 2, requires_grad=True), torch.tensor([2, 0, 0, 1, 2, 2])
+    split = block([x, (table, index), e])
+    joined = block(torch.cat([x, table[index], e], -1))
     torch.testing.assert_close(split, joined)
     with torch.no_grad():
-        torch.testing.assert_close(block(x, extra=e), joined)
-    grads = torch.autograd.grad(split.square().sum(), [x, e, block.fc1.weight, block.skip.weight])
-    ref = torch.autograd.grad(joined.square().sum(), [x, e, block.fc1.weight, block.skip.weight])
+        torch.testing.assert_close(block([x, (table, index), e]), joined)
+        torch.testing.assert_close(block([x, table[index], e]), joined)
+    wrt = [x, e, table, block.fc1.weight, block.skip.weight]
+    grads = torch.autograd.grad(split.square().sum(), wrt)
+    ref = torch.autograd.grad(joined.square().sum(), wrt)
     for a, b in zip(grads, ref, strict=True):
         torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="x: expected 9 input columns in all, got 7"):
+        block([x, e])
+
+
+def test_refiner_bps_table_equals_the_repeated_rows():
+    """A BPS table with an index gives the refined arms, the BatchNorm running statistics and the
+    gradients of the same BPS repeated row by row, in training (with and without a row mask) and
+    in evaluation."""
+    torch.manual_seed(3)
+    skel = Skeleton.kit_mmm(fingers=False)
+    R, U, P = 12, 4, 16
+    index = torch.tensor([0, 0, 1, 1, 1, 3, 3, 2, 0, 3, 3, 3])
+    args = (torch.randn(R, 53, 3), torch.randn(R, 4, 3))
+    table, side = torch.rand(U, P), torch.randint(0, 2, (R,))
+    for row_weight in (None, (torch.arange(R) % 3 > 0)):
+        phi = GrabNetRefiner(53, 3, 4, skel.arm_index, bps_size=P)
+        ref = copy.deepcopy(phi)
+        out = phi(*args, table, side, row_weight=row_weight, bps_index=index)
+        want = ref(*args, table[index], side, row_weight=row_weight)
+        torch.testing.assert_close(out, want)
+        for a, b in zip(phi.buffers(), ref.buffers(), strict=True):
+            torch.testing.assert_close(a, b)
+        grads = torch.autograd.grad(out.square().sum(), list(phi.parameters()))
+        ref_grads = torch.autograd.grad(want.square().sum(), list(ref.parameters()))
+        for a, b in zip(grads, ref_grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+        phi.eval(), ref.eval()
+        with torch.no_grad():
+            torch.testing.assert_close(phi(*args, table, side, bps_index=index), ref(*args, table[index], side))
+    with pytest.raises(ValueError, match="bps_index: expected 12 rows like context, got 3"):
+        phi(*args, table, side, bps_index=index[:3])

@@ -97,10 +97,18 @@ def test_sides_are_applied_in_order():
     left_twice = torch.zeros(B, 2, dtype=torch.long)
     later_wins = pem(**kw, sides=left_twice, contact_override=torch.tensor([[0, 1]] * B))
     only_second = pem(**kw, sides=left_twice[:, :1], contact_override=torch.tensor([[1]] * B))
-    assert torch.equal(later_wins.pose, only_second.pose)
+    # Φ runs on 2·B rows in one call and on B rows in the other; a BLAS may round a row's product
+    # differently with the number of rows, so the arms agree to rounding, the rest exactly.
+    arm = torch.zeros(53, dtype=torch.bool)
+    arm[SKEL.arm_index[0]] = True
+    torch.testing.assert_close(later_wins.pose, only_second.pose, rtol=1e-6, atol=1e-5)
+    assert torch.equal(later_wins.pose[:, ~arm], only_second.pose[:, ~arm])
     first_kept = pem(**kw, sides=left_twice, contact_override=torch.tensor([[0, N]] * B))
     only_first = pem(**kw, sides=left_twice[:, :1], contact_override=torch.tensor([[0]] * B))
-    assert torch.equal(first_kept.pose, only_first.pose)
+    torch.testing.assert_close(first_kept.pose, only_first.pose, rtol=1e-6, atol=1e-5)
+    assert torch.equal(first_kept.pose[:, ~arm], only_first.pose[:, ~arm])
+    # the two selections give different arms, so the comparisons above are not vacuous
+    assert not torch.allclose(first_kept.pose[:, arm], later_wins.pose[:, arm])
     both = pem(**kw, sides=torch.tensor([[0, 1]] * B), contact_override=torch.tensor([[0, 1]] * B))
     for s, obj in ((0, 0), (1, 1)):
         phi = pem.refiner(both.base_pose, kw["objects"][:, obj], kw["bps"][:, obj], torch.full((B,), s))
@@ -185,3 +193,49 @@ def test_contact_classifier_equals_the_concatenated_input(B, N, S, seed):
     out = clf(features, labels, sides, mask)
     torch.testing.assert_close(out[real], plain[real], rtol=1e-5, atol=1e-6)
     assert torch.isneginf(out[~real]).all()
+
+
+@settings(max_examples=10, deadline=None)
+@given(pem_inputs(), st.booleans(), st.integers(0, 2**16))
+def test_a_shared_bps_table_equals_the_bps_repeated_per_row(args, pack, seed):
+    """Rows that share windows may pass one BPS per window and ``bps_index``: in training and in
+    evaluation, packed or not, the output, the refined candidates, the refiner's running statistics
+    and the gradients are those of the BPS repeated row by row."""
+    B = args["object_mask"].shape[0]
+    g = torch.Generator().manual_seed(seed)
+    windows = 1 + B // 2
+    index = torch.randint(windows, (B,), generator=g)
+    table = torch.rand(windows, args["bps"].shape[1], P, generator=g)
+    shared = dict(args, bps=table, bps_index=index)
+    repeated = dict(args, bps=table[index])
+    for training in (True, False):
+        pem = make_pem(seed=1, pack_objects=pack).train(training)
+        ref = make_pem(seed=1, pack_objects=pack).train(training)
+        torch.manual_seed(2)
+        out = pem(**shared, selected_only=False)
+        torch.manual_seed(2)
+        want = ref(**repeated, selected_only=False)
+        torch.testing.assert_close(out.refined, want.refined, rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(out.pose, want.pose, rtol=1e-5, atol=1e-4)
+        for a, b in zip(pem.buffers(), ref.buffers(), strict=True):
+            torch.testing.assert_close(a, b)
+        grads = torch.autograd.grad(out.refined.square().sum(), list(pem.refiner.parameters()))
+        ref_grads = torch.autograd.grad(want.refined.square().sum(), list(ref.refiner.parameters()))
+        for a, b in zip(grads, ref_grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-3)
+    pem.eval()
+    torch.testing.assert_close(pem(**shared).pose, pem(**repeated).pose)  # Φ for the selected object only
+
+
+def test_bps_index_is_checked():
+    pem = make_pem()
+    B, N = 2, 3
+    kw = dict(features=torch.randn(B, N + 1, FEAT), labels=torch.randn(B, N + 1, LAB),
+              objects=torch.randn(B, N, K, D), object_mask=torch.ones(B, N, dtype=torch.bool),
+              sides=torch.tensor([[0, 1]] * B))
+    with pytest.raises(ValueError, match=r"bps_index: expected B = 2 rows like object_mask, got \(3,\)"):
+        pem(**kw, bps=torch.rand(1, N, P), bps_index=torch.zeros(3, dtype=torch.long))
+    with pytest.raises(ValueError, match="bps_index: expected a long tensor"):
+        pem(**kw, bps=torch.rand(1, N, P), bps_index=torch.zeros(2))
+    with pytest.raises(ValueError, match=r"bps: expected \(2, 3, P\) like object_mask, got \(1, 3, 16\)"):
+        pem(**kw, bps=torch.rand(1, N, P))

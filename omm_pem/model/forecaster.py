@@ -60,6 +60,11 @@ def _repeat(t: torch.Tensor | None, T: int) -> torch.Tensor | None:
     return None if t is None else t.unsqueeze(1).expand(t.shape[0], T, *t.shape[1:]).flatten(0, 1)
 
 
+def _window_of_rows(B: int, T: int, device: torch.device) -> torch.Tensor:
+    """(B·T,) long: the window b of each row b·T + t, so that rows share their window's BPS."""
+    return torch.arange(B, device=device).repeat_interleave(T)
+
+
 def _stage_output(rows: list[HeadOutput] | HeadOutput, B: int, T: int, sides: torch.Tensor) -> StageOutput:
     """Assemble per-row head outputs into (B, T, ...) tensors."""
     names = ("human", "objects", "human_base", "object_proposal", "fingers", "fingers_base", "alpha",
@@ -146,7 +151,7 @@ class BimanualForecaster(nn.Module):
             _rows(g), _repeat(labels, T), _repeat(entity_labels, T), _repeat(mask, T),
             _repeat(sides, T), _rows(previous), context_pose=_rows(batch.observed_human),
             refiner_objects=_rows(batch.past("objects")) if self.training else None,
-            bps=_repeat(batch.bps, T),
+            bps=batch.bps, bps_index=_window_of_rows(B, T, obs_x.device),
             alpha_override=_rows(batch.past("motion")) if ground_truth_labels else None,
             contact_override=_rows(contact) if ground_truth_labels else None,
             observed_pose=_rows(batch.observed_human), observed_fingers=_rows(batch.observed_fingers),
@@ -190,7 +195,7 @@ class BimanualForecaster(nn.Module):
                 _rows(g[:, T1 - 1 :]), _repeat(labels, T2), _repeat(entity_labels, T2),
                 _repeat(mask, T2), _repeat(sides, T2), _rows(prev(objects, fut_x)),
                 previous_pose=_rows(prev(human, fut_h)), previous_fingers=_rows(prev(fingers, fut_f)),
-                refiner_objects=_rows(fut_x), bps=_repeat(batch.bps, T2),
+                refiner_objects=_rows(fut_x), bps=batch.bps, bps_index=_window_of_rows(B, T2, human.device),
                 alpha_override=_rows(motion), contact_override=_rows(contact),
             )  # fmt: skip
             return _stage_output(out, B, T2, sides)

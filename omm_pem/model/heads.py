@@ -79,6 +79,7 @@ class StageHeads(nn.Module):
         context_pose: torch.Tensor | None = None,
         refiner_objects: torch.Tensor | None = None,
         bps: torch.Tensor | None = None,
+        bps_index: torch.Tensor | None = None,
         alpha_override: torch.Tensor | None = None,
         contact_override: torch.Tensor | None = None,
         observed_pose: torch.Tensor | None = None,
@@ -95,7 +96,8 @@ class StageHeads(nn.Module):
             previous_pose, previous_fingers (Tensor | None): ŷ^{t-1} for displacements.
             context_pose (Tensor | None): the pose Φ sees (arms removed inside Φ); None: ŷ_Ψ.
             refiner_objects (Tensor | None): object poses Φ conditions on; None: the gated ones.
-            bps (Tensor | None): (R, N, P).
+            bps (Tensor | None): (R, N, P), or (B, N, P) with ``bps_index`` (R,), the window of
+                each row (see :class:`~omm_pem.pem.PoseEnsembleModule`).
             alpha_override, contact_override: ground-truth labels for the "w/ GT" runs.
             observed_pose, observed_fingers (Tensor | None): reconstruction only: ȳ, whose joints
                 outside the masked arm ``sides[:, 0]`` are kept (eq. 8's ``y ∘ m_s``); Ψ supplies
@@ -129,7 +131,7 @@ class StageHeads(nn.Module):
         pem = self.pem(
             g, entity_labels, omm.pose if refiner_objects is None else refiner_objects, object_mask,
             sides, base_pose=base, base_fingers=base_fingers, context_pose=context_pose, bps=bps,
-            contact_override=contact_override,
+            contact_override=contact_override, bps_index=bps_index,
         )  # fmt: skip
         return HeadOutput(
             human=pem.pose, objects=omm.pose, human_base=psi,
