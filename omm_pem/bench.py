@@ -93,6 +93,8 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
     """Median forward, backward and optimiser times of one training step, and FLOPs per sample."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    from .graph_gru import GraphGRU
+
     model, batch = _model_and_batch(batch_size, device, **config)
     model.train()
     loss_fn = _loss_fn(model, device)
@@ -114,9 +116,16 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
         if i >= warmup:
             for name, value in zip(parts, (t1 - t0, t2 - t1, t3 - t2), strict=True):
                 parts[name].append(value)
+    # Useful FLOPs: a GRU recomputed in the backward pass (``recompute_gru``) is counted once.
+    grus = [m for m in model.modules() if isinstance(m, GraphGRU)]
+    recompute = [m.recompute for m in grus]
+    for m in grus:
+        m.recompute = False
     with FlopCounterMode(display=False) as counter:
         loss = loss_fn(model(batch), batch)["total"]
         loss.backward()
+    for m, flag in zip(grus, recompute, strict=True):
+        m.recompute = flag
     result = {name: statistics.median(values) for name, values in parts.items()}
     result["step"] = sum(result.values())
     result["samples_per_s"] = batch_size / result["step"]
@@ -184,6 +193,24 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
         slow = _median_time(lambda: model.forecast(batch, *past, teacher_forcing=True, batched=False),
                             device, repeats, warmup)
         out["batched_teacher_forcing"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+    model.train()
+    loss_fn = _loss_fn(model, device)
+    pems = [heads.pem for heads in (getattr(model, "rec_heads", None), model.fc_heads) if heads is not None]
+
+    def training_pass():
+        loss_fn(model(batch), batch)["total"].backward()
+
+    for pem in pems:
+        pem.bps_table = True
+    fast = _median_time(training_pass, device, repeats, warmup)
+    for pem in pems:
+        pem.bps_table = False  # the plain path: one BPS row per (row, side, object)
+    try:
+        slow = _median_time(training_pass, device, repeats, warmup)
+    finally:
+        for pem in pems:
+            pem.bps_table = model.config.bps_table
+    out["bps_table_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
     return out
 
 
@@ -307,6 +334,14 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                   plain_heads_parameters=plain["parameters"])
     peaks = peak_train_memory_mb(128, dev, runs=1 if quick else 5, **model)
     result["train_b128_peak_mb"], result["train_b128_peak_mb_runs"] = statistics.median(peaks), peaks
+    # The memory-for-time switch: the graph GRUs recomputed in the backward pass.
+    other = {**model, "recompute_gru": not model.get("recompute_gru", False)}
+    step = train_step(128, dev, repeats, warmup, **other)
+    peaks = peak_train_memory_mb(128, dev, runs=1 if quick else 5, **other)
+    result["recompute_gru_variant"] = {
+        "recompute_gru": other["recompute_gru"], "train_b128_samples_per_s": step["samples_per_s"],
+        "train_b128_peak_mb": statistics.median(peaks), "train_b128_peak_mb_runs": peaks,
+    }
     result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
     if data:
         result.update(data_path_fresh_process(quick))
@@ -345,6 +380,11 @@ def format_report(result: dict[str, Any]) -> str:
     runs = result.get("train_b128_peak_mb_runs", [])
     lines.append(f"peak memory, train b128: {result['train_b128_peak_mb']:.0f} MB (median of "
                  f"{len(runs)} processes: {', '.join(f'{r:.0f}' for r in runs)})")
+    variant = result.get("recompute_gru_variant")
+    if variant:
+        lines.append(f"with recompute_gru={variant['recompute_gru']}: train b128 "
+                     f"{variant['train_b128_samples_per_s']:.1f} samples/s, peak memory "
+                     f"{variant['train_b128_peak_mb']:.0f} MB")
     for name, v in result["fast_paths"].items():
         lines.append(f"fast path {name}: {v['fast_s'] * 1e3:.1f} ms vs {v['plain_s'] * 1e3:.1f} ms plain "
                      f"({v['speedup']:.2f}x)")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from ._checks import check_bool_mask, check_dims
 
@@ -89,6 +90,11 @@ class GraphGRU(nn.Module):
             output zeros either way, so this saves their time and memory) at the price of one
             device synchronisation per call (counting them); False runs every slot, the plain path
             it is tested against. Default True.
+        recompute (bool): while training with gradients, :meth:`encode` keeps only the GRU's
+            input sequence and recomputes the GRU in the backward pass
+            (``torch.utils.checkpoint``): the GRU's gates for every step and node are then not
+            held from the forward to the backward pass, for one more GRU forward per step. The
+            outputs and gradients are unchanged (tested). Default False.
 
     Shape:
         - v: (B, T, E, C) for :meth:`encode`, (B, E, C) for :meth:`step`
@@ -109,12 +115,13 @@ class GraphGRU(nn.Module):
         message: str = "dense",
         learn_init: bool = True,
         pack_nodes: bool = True,
+        recompute: bool = False,
     ) -> None:
         super().__init__()
         if message not in ("dense", "pyg"):
             raise ValueError(f"message: expected 'dense' or 'pyg', got {message!r}")
         self.in_channels, self.hidden_channels, self.message = in_channels, hidden_channels, message
-        self.pack_nodes = pack_nodes
+        self.pack_nodes, self.recompute = pack_nodes, recompute
         self.gru = nn.GRU(2 * in_channels, hidden_channels, batch_first=True)
         self.init = nn.Linear(2 * in_channels, hidden_channels) if learn_init else None
         self._conv = None
@@ -174,14 +181,20 @@ class GraphGRU(nn.Module):
         h0 = h.reshape(1, B * E, -1)
         if self.pack_nodes:  # the real nodes' sequences only, scattered back into zeros
             rows = node_mask.reshape(-1).nonzero().squeeze(1)  # (R,)
-            out_r, last_r = self.gru(seq.index_select(0, rows), h0.index_select(1, rows))
+            out_r, last_r = self._sequence(seq.index_select(0, rows), h0.index_select(1, rows))
             out = out_r.new_zeros(B * E, T, self.hidden_channels).index_copy(0, rows, out_r)
             last = last_r.new_zeros(1, B * E, self.hidden_channels).index_copy(1, rows, last_r)
             return out.view(B, E, T, -1).transpose(1, 2), last.view(B, E, -1)
-        out, last = self.gru(seq, h0)
+        out, last = self._sequence(seq, h0)
         keep = node_mask[:, None, :, None]
         out = torch.where(keep, out.view(B, E, T, -1).transpose(1, 2), 0.0)  # (B, T, E, H)
         return out, torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
+
+    def _sequence(self, seq: torch.Tensor, h0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The GRU over (rows, T, 2C) sequences, recomputed in backward when ``recompute``."""
+        if self.recompute and self.training and torch.is_grad_enabled():
+            return checkpoint(self.gru, seq, h0, use_reentrant=False)
+        return self.gru(seq, h0)
 
     def step(self, v: torch.Tensor, node_mask: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """Advance one step: (B, E, C) encodings and state (B, E, H) -> new state (B, E, H)."""

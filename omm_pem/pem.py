@@ -123,6 +123,10 @@ class PoseEnsembleModule(nn.Module):
             True; False keeps shapes static (no host synchronisation) at the price of padded rows.
         selected_in_eval (bool): in evaluation, run Φ for the selected object of each side only
             (the same pose as refining all objects, at a fraction of the cost). Default True.
+        bps_table (bool): Φ reads the BPS as one table row per object, so that its first-layer
+            products with the BPS are taken once per object (and once per window with
+            ``bps_index``) instead of once per (row, side, object); False gathers a BPS row for
+            each, the plain path it is tested against. Default True.
 
     Shape:
         - features: (B, N+1, F), objects first, human last
@@ -169,6 +173,7 @@ class PoseEnsembleModule(nn.Module):
         tau: float = 1.0,
         pack_objects: bool = True,
         selected_in_eval: bool = True,
+        bps_table: bool = True,
     ) -> None:
         super().__init__()
         if tau <= 0:
@@ -176,7 +181,7 @@ class PoseEnsembleModule(nn.Module):
         self.feature_dim, self.label_dim = feature_dim, label_dim
         self.num_joints, self.dims, self.markers, self.fingers = num_joints, dims, markers, fingers
         self.bps_size, self.displacement, self.tau = bps_size, displacement, tau
-        self.pack_objects, self.selected_in_eval = pack_objects, selected_in_eval
+        self.pack_objects, self.selected_in_eval, self.bps_table = pack_objects, selected_in_eval, bps_table
         self.classifier = ContactClassifier(feature_dim, label_dim, classifier_hidden)  # φ_c2
         self.refiner = GrabNetRefiner(  # Φ
             num_joints, dims, markers, arm_index, bps_size, fingers,
@@ -273,8 +278,9 @@ class PoseEnsembleModule(nn.Module):
     ) -> torch.Tensor:
         """Φ for every (side, object) pair in one batched call, (B, S, N, A·D + F).
 
-        Φ reads the BPS as a table of (B'·N) rows, one per object, so its first-layer products
-        with the BPS are taken once per object rather than once per (row, side) pair.
+        With ``bps_table``, Φ reads the BPS as a table of (B'·N) rows, one per object, so its
+        first-layer products with the BPS are taken once per object rather than once per
+        (row, side) pair.
         """
         B, N = object_mask.shape
         S = sides.shape[1]
@@ -289,12 +295,15 @@ class PoseEnsembleModule(nn.Module):
             weight = None
         else:
             weight = rows
-        table = table_index = None
+        bps_rows = table_index = None
         if bps is not None:
-            table = bps.flatten(0, 1)  # (B'·N, P)
-            table_index = (b_idx if bps_index is None else bps_index[b_idx]) * N + n_idx
+            windows = b_idx if bps_index is None else bps_index[b_idx]
+            if self.bps_table:
+                bps_rows, table_index = bps.flatten(0, 1), windows * N + n_idx  # (B'·N, P), (rows,)
+            else:
+                bps_rows = bps[windows, n_idx]  # (rows, P)
         refined = self.refiner(
-            context[b_idx], objects[b_idx, n_idx], table, s_val, row_weight=weight, bps_index=table_index
+            context[b_idx], objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index
         )
         if self.pack_objects:
             out = out.index_copy(0, keep, refined)

@@ -52,6 +52,35 @@ def test_whole_window_encoding_equals_stepping(data):
     torch.testing.assert_close(h, last, rtol=1e-5, atol=1e-6)
 
 
+@given(graphs(), st.booleans())
+def test_recomputing_the_gru_changes_neither_outputs_nor_gradients(data, pack):
+    """``recompute=True`` keeps only the GRU's input sequence for the backward pass: the outputs are
+    bit for bit those of the plain path, the gradients (inputs and parameters) equal to rounding,
+    and outside training nothing is recomputed."""
+    v, mask = data
+    torch.manual_seed(1)
+    plain = GraphGRU(5, 7, pack_nodes=pack)
+    lean = GraphGRU(5, 7, pack_nodes=pack, recompute=True)
+    lean.load_state_dict(plain.state_dict())
+    x, y = v.clone().requires_grad_(True), v.clone().requires_grad_(True)
+    (a, ha), (b, hb) = plain.encode(x, mask), lean.encode(y, mask)
+    assert torch.equal(a, b) and torch.equal(ha, hb)
+    assert b.grad_fn is not None
+    (a.square().sum() + ha.sum()).backward()
+    (b.square().sum() + hb.sum()).backward()
+    torch.testing.assert_close(x.grad, y.grad, rtol=1e-5, atol=1e-6)
+    for p, q in zip(plain.parameters(), lean.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-6)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
+        lean.encode(y, mask)
+    held_lean = sum(saved)
+    saved.clear()
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
+        plain.encode(x, mask)
+    assert held_lean < sum(saved)  # the point of the switch: less is kept for the backward pass
+
+
 @given(graphs())
 def test_packed_nodes_equal_every_slot(data):
     """The fast path (GRU over the real nodes only) against the plain one (every slot), with

@@ -198,9 +198,10 @@ def test_contact_classifier_equals_the_concatenated_input(B, N, S, seed):
 @settings(max_examples=10, deadline=None)
 @given(pem_inputs(), st.booleans(), st.integers(0, 2**16))
 def test_a_shared_bps_table_equals_the_bps_repeated_per_row(args, pack, seed):
-    """Rows that share windows may pass one BPS per window and ``bps_index``: in training and in
-    evaluation, packed or not, the output, the refined candidates, the refiner's running statistics
-    and the gradients are those of the BPS repeated row by row."""
+    """Rows that share windows may pass one BPS per window and ``bps_index``: with Φ reading it as a
+    table (the fast path), in training and in evaluation, packed or not, the output, the refined
+    candidates, the refiner's running statistics and the gradients are those of the plain path
+    (``bps_table=False``) given the BPS repeated row by row."""
     B = args["object_mask"].shape[0]
     g = torch.Generator().manual_seed(seed)
     windows = 1 + B // 2
@@ -210,7 +211,7 @@ def test_a_shared_bps_table_equals_the_bps_repeated_per_row(args, pack, seed):
     repeated = dict(args, bps=table[index])
     for training in (True, False):
         pem = make_pem(seed=1, pack_objects=pack).train(training)
-        ref = make_pem(seed=1, pack_objects=pack).train(training)
+        ref = make_pem(seed=1, pack_objects=pack, bps_table=False).train(training)
         torch.manual_seed(2)
         out = pem(**shared, selected_only=False)
         torch.manual_seed(2)

@@ -31,6 +31,9 @@ FAST_PATHS = {
                                   "(side, object) pair (whole model, batch 128)",
     "batched_teacher_forcing": "teacher-forced forecasting decoded in one batched call against step by step "
                                "(forecasting stage, batch 128)",
+    "bps_table_training_pass": "Φ's products with the BPS once per object (a table row per object and "
+                               "window) against once per (frame, side, object) (forward and backward, "
+                               "whole model, batch 128)",
 }
 
 
@@ -97,6 +100,14 @@ def render_page(b: dict, notes: str | None = None) -> str:
     lines.append(f"| plain heads (w/o OMM + PEM) | 128 | | | | {b['plain_heads_train_b128_samples_per_s']:.1f} | "
                  f"{b['plain_heads_train_b128_flops_per_sample'] / 1e6:.0f} | "
                  f"{100 * b['plain_heads_train_b128_flop_fraction']:.1f} % |")  # fmt: skip
+    variant = b.get("recompute_gru_variant")
+    if variant:
+        lines += ["", f"With `recompute_gru={variant['recompute_gru']}` (the graph GRUs recomputed in the backward "
+                  "pass instead of keeping their gates), the same batch-128 step runs at "
+                  f"{variant['train_b128_samples_per_s']:.1f} samples/s with a peak of "
+                  f"{variant['train_b128_peak_mb']:.0f} MB (median of "
+                  f"{', '.join(f'{r:.0f}' for r in variant['train_b128_peak_mb_runs'])} MB), against "
+                  f"{b['train_b128_samples_per_s']:.1f} samples/s and {b['train_b128_peak_mb']:.0f} MB above."]
     lines += ["", "## Inference", "", "| batch | time | samples/s | MFLOP/sample |", "|---|---|---|---|",
               f"| 1 | {b['infer_b1_ms']:.1f} ms | {1e3 / b['infer_b1_ms']:.1f} | |",
               f"| 128 | {128 / b['infer_b128_samples_per_s'] * 1e3:.0f} ms | {b['infer_b128_samples_per_s']:.0f} | "

@@ -38,6 +38,11 @@ class ForecasterConfig:
             decoding then runs as one batched call over all future steps).
         message: graph message passing, ``"dense"`` or ``"pyg"``.
         pack_objects: run Φ on real objects only.
+        bps_table: Φ takes its products with each window's BPS once per object
+            (``PoseEnsembleModule(bps_table=True)``); False repeats them for every frame and side.
+        recompute_gru: recompute the graph GRUs' whole-window passes in the backward pass instead
+            of keeping their gates (``GraphGRU(recompute=True)``): less memory in training, one
+            more GRU forward per step; the results are the same.
     """
 
     num_joints: int = 53
@@ -64,6 +69,8 @@ class ForecasterConfig:
     teacher_forcing: bool = True
     message: str = "dense"
     pack_objects: bool = True
+    bps_table: bool = True
+    recompute_gru: bool = False
 
     def __post_init__(self) -> None:
         self.arm_index = tuple(tuple(int(i) for i in row) for row in self.arm_index)
