@@ -150,6 +150,7 @@ def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, 
 
 def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dict[str, dict[str, float]]:
     """Each fast path against the plain path it replaces, on the same inputs, in this run."""
+    from .grabnet import GrabNetRefiner
     from .graph_gru import GraphGRU
     from .model import ForecasterConfig
 
@@ -178,6 +179,8 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
 
     model, batch = _model_and_batch(128, device, **config)
     model.eval()
+    one, one_batch = _model_and_batch(1, device, **config)
+    one.eval()
     pem = model.fc_heads.pem
     with torch.inference_mode():
         fast = _median_time(lambda: model(batch), device, repeats, warmup)
@@ -187,6 +190,16 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
         finally:
             pem.selected_in_eval = True
         out["refiner_selected_only_eval"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        refiners = [m for m in one.modules() if isinstance(m, GrabNetRefiner)]
+        fast = _median_time(lambda: one(one_batch), device, 3 * repeats, warmup)
+        for m in refiners:
+            m.fold_in_eval = False  # the plain path: the BatchNorms as they are
+        try:
+            slow = _median_time(lambda: one(one_batch), device, 3 * repeats, warmup)
+        finally:
+            for m in refiners:
+                m.fold_in_eval = True
+        out["refiner_folded_eval_b1"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
         past = batch.past("human"), batch.past("fingers"), batch.past("objects")
         fast = _median_time(lambda: model.forecast(batch, *past, teacher_forcing=True, batched=True),
                             device, repeats, warmup)

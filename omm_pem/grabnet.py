@@ -107,6 +107,23 @@ class ResBlock(nn.Module):
         return F.leaky_relu(skip + h, act, inplace=True)
 
 
+def _bn_affine(bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """σ, τ with BN(u) = σ ⊙ u + τ under the running statistics."""
+    sigma = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.affine:
+        sigma = sigma * bn.weight
+    tau = -bn.running_mean * sigma
+    return sigma, (tau + bn.bias) if bn.affine else tau
+
+
+def _folded_block(x, w, b, v, c, hidden: int, slope: float) -> torch.Tensor:
+    """ResBlock with folded BatchNorms: ``[fc1 | skip]`` as one product, then fc2."""
+    y = torch.addmm(b, x, w)  # (R, H + W)
+    inner = F.leaky_relu(y[:, :hidden], slope)
+    skip = F.leaky_relu(y[:, hidden:], slope)
+    return F.leaky_relu(torch.addmm(c, inner, v).add_(skip), slope, inplace=True)
+
+
 def _join(parts: torch.Tensor | Sequence[Part]) -> torch.Tensor:
     """The (R, Fin) input that the column blocks stand for."""
     if isinstance(parts, torch.Tensor):
@@ -215,6 +232,8 @@ class GrabNetRefiner(nn.Module):
         self.block1 = ResBlock(in0, width, hidden)
         self.block2 = ResBlock(width + in0, width, hidden)
         self.head = nn.Linear(width, self.out_features)
+        self.fold_in_eval = True
+        self._folded: tuple[tuple | None, tuple[torch.Tensor, ...]] | None = None
 
     def forward(
         self,
@@ -235,6 +254,18 @@ class GrabNetRefiner(nn.Module):
         parts = [local_pose.flatten(1), local_markers.flatten(1), F.one_hot(side, 2).to(context.dtype)]
         if self.label_dim:
             parts.append(label)
+        if self._can_fold():
+            if self.bps_norm is not None:
+                parts.insert(0, bps if bps_index is None else bps.index_select(0, bps_index))
+            out = self._folded_forward(torch.cat(parts, dim=-1))
+        else:
+            out = self._forward(parts, bps, row_weight, bps_index)
+        arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
+        arm = arm + centroid[:, None]  # back to the input frame
+        return torch.cat([arm.flatten(1), out[:, self.out_features - self.fingers :]], dim=-1)
+
+    def _forward(self, parts, bps, row_weight, bps_index) -> torch.Tensor:
+        """X0 -> two residual blocks -> head, (R, A·D + F), BatchNorms as they are."""
         if self.bps_norm is None or bps_index is None:
             if self.bps_norm is not None:
                 parts.insert(0, self.bps_norm(bps, row_weight))
@@ -246,10 +277,52 @@ class GrabNetRefiner(nn.Module):
             x0 = [(self.bps_norm(bps, uses), bps_index), torch.cat(parts, dim=-1)]
         h = self.block1(x0[0] if len(x0) == 1 else x0, row_weight)
         h = self.block2([*x0, h], row_weight)  # the input [X0, h] of CoarseNet's second block
-        out = self.head(h)  # (R, A·D + F)
-        arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
-        arm = arm + centroid[:, None]  # back to the input frame
-        return torch.cat([arm.flatten(1), out[:, self.out_features - self.fingers :]], dim=-1)
+        return self.head(h)  # (R, A·D + F)
+
+    # -- evaluation: the BatchNorms folded into the products ------------------------------------
+    def _can_fold(self) -> bool:
+        """In evaluation without gradients every BatchNorm is an affine map with fixed statistics
+        and can be folded into the linear layer next to it."""
+        return (self.fold_in_eval and not self.training and not torch.is_grad_enabled()
+                and self.block1.skip is not None and self.block2.skip is not None)
+
+    def _folded_forward(self, x0: torch.Tensor) -> torch.Tensor:
+        """The same function as :meth:`_forward` in evaluation, in five products.
+
+        With BN(u) = σ ⊙ u + τ (σ = γ / sqrt(var + ε), τ = β − σ μ, running statistics):
+        BN(W u + b) = (σ W) u + (σ b + τ), and W_P BN(BPS) = (W_P diag σ) BPS + W_P τ for the BPS
+        columns of every product that reads X0. Each block's fc1 and skip read the same input, so
+        they are stacked into one product. ``x0`` holds the raw BPS in place of BN(BPS).
+        """
+        a = self.block1.negative_slope
+        w1, b1, v1, c1, w2, b2, v2, c2 = self._folded_weights()
+        h = _folded_block(x0, w1, b1, v1, c1, self.block1.fc1.out_features, a)
+        h = _folded_block(torch.cat([x0, h], dim=-1), w2, b2, v2, c2, self.block2.fc1.out_features, a)
+        return self.head(h)
+
+    def _folded_weights(self) -> tuple[torch.Tensor, ...]:
+        """The folded, transposed weights; rebuilt whenever a parameter or a statistic changes
+        (an optimiser step, ``load_state_dict``, a move to another device)."""
+        tensors = (*self.parameters(), *self.buffers())
+        # tensors made under torch.inference_mode carry no version counter: no cache for them
+        key = None if any(t.is_inference() for t in tensors) else tuple((id(t), t._version) for t in tensors)
+        if key is None or self._folded is None or self._folded[0] != key:
+            with torch.no_grad():
+                weights = (*self._fold_block(self.block1), *self._fold_block(self.block2))
+            self._folded = (key, tuple(w.contiguous() for w in weights))
+        return self._folded[1]
+
+    def _fold_block(self, block: ResBlock) -> tuple[torch.Tensor, ...]:
+        sigma1, tau1 = _bn_affine(block.bn1)
+        sigma2, tau2 = _bn_affine(block.bn2)
+        w = torch.cat([sigma1[:, None] * block.fc1.weight, block.skip.weight])  # (H + W, Fin)
+        b = torch.cat([sigma1 * block.fc1.bias + tau1, block.skip.bias])
+        if self.bps_norm is not None:  # the first P input columns read BN(BPS)
+            sigma_p, tau_p = _bn_affine(self.bps_norm)
+            P = self.bps_size
+            b = b + w[:, :P] @ tau_p
+            w = torch.cat([w[:, :P] * sigma_p, w[:, P:]], dim=1)
+        return w.t(), b, (sigma2[:, None] * block.fc2.weight).t(), sigma2 * block.fc2.bias + tau2
 
     def _centroid(self, markers: torch.Tensor) -> torch.Tensor:
         centroid = markers.mean(dim=1)  # (R, D)

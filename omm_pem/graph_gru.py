@@ -201,7 +201,9 @@ class GraphGRU(nn.Module):
         self._check(v, node_mask, 3)
         B, E, _ = v.shape
         m = self.messages(v, node_mask)  # (B, E, 2C)
-        _, last = self.gru(m.reshape(B * E, 1, -1), h.reshape(1, B * E, -1))
+        g = self.gru  # one step of the same GRU, as a cell: no sequence set-up per call
+        last = torch.gru_cell(m.reshape(B * E, -1), h.reshape(B * E, -1), g.weight_ih_l0, g.weight_hh_l0,
+                              g.bias_ih_l0, g.bias_hh_l0)
         return torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
 
     def _check(self, v: torch.Tensor, node_mask: torch.Tensor, ndim: int) -> None:

@@ -34,7 +34,8 @@ def test_every_stable_key_is_reported(result):
     assert 0 < result["train_b128_flop_fraction"] < 2
     assert result["plain_heads_train_b128_flops_per_sample"] < result["train_b128_flops_per_sample"]
     assert set(result["fast_paths"]) == {"whole_window_encoding", "dense_message_passing",
-                                         "refiner_selected_only_eval", "batched_teacher_forcing",
+                                         "refiner_selected_only_eval", "refiner_folded_eval_b1",
+                                         "batched_teacher_forcing",
                                          "bps_table_training_pass"}
     assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
     variant = result["recompute_gru_variant"]

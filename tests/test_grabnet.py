@@ -169,3 +169,52 @@ def test_refiner_bps_table_equals_the_repeated_rows():
             torch.testing.assert_close(phi(*args, table, side, bps_index=index), ref(*args, table[index], side))
     with pytest.raises(ValueError, match="bps_index: expected 12 rows like context, got 3"):
         phi(*args, table, side, bps_index=index[:3])
+
+
+def test_folded_evaluation_equals_the_batchnorms_and_follows_parameter_changes():
+    """In evaluation without gradients Φ runs with its BatchNorms folded into the products: the same
+    arms as the plain path (``fold_in_eval=False``), also after the weights or the statistics change
+    (an optimiser step, a state dict loaded), and with a BPS table."""
+    torch.manual_seed(4)
+    phi = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=16, fingers=19)
+    R = 9
+    args = (torch.randn(R, 53, 3), torch.randn(R, 4, 3), torch.rand(R, 16), torch.randint(0, 2, (R,)))
+    opt = torch.optim.SGD(phi.parameters(), lr=0.05)
+
+    def both():
+        phi.eval()
+        with torch.no_grad():
+            folded = phi(*args)
+            phi.fold_in_eval = False
+            plain = phi(*args)
+            phi.fold_in_eval = True
+        return folded, plain
+
+    for _ in range(3):
+        phi.train()
+        opt.zero_grad()
+        phi(*args).square().mean().backward()
+        opt.step()
+        folded, plain = both()
+        assert torch.isfinite(plain).all()
+        torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5)
+    other = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=16, fingers=19)
+    phi.load_state_dict(other.state_dict())
+    folded, plain = both()
+    torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5)
+    table, index = torch.rand(3, 16), torch.randint(0, 3, (R,))
+    with torch.no_grad():
+        torch.testing.assert_close(phi(*args[:2], table, args[3], bps_index=index),
+                                   phi(*args[:2], table[index], args[3]), rtol=1e-5, atol=1e-5)
+
+
+def test_folded_evaluation_of_a_refiner_built_under_inference_mode():
+    """Tensors made under ``torch.inference_mode`` have no version counter; Φ then folds on every
+    call instead of caching, and still equals the plain path."""
+    with torch.inference_mode():
+        torch.manual_seed(5)
+        phi = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=16).eval()
+        args = (torch.randn(4, 53, 3), torch.randn(4, 4, 3), torch.rand(4, 16), torch.tensor([0, 1, 1, 0]))
+        folded = phi(*args)
+        phi.fold_in_eval = False
+        torch.testing.assert_close(folded, phi(*args), rtol=1e-5, atol=1e-5)

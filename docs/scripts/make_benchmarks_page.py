@@ -29,6 +29,8 @@ FAST_PATHS = {
     "dense_message_passing": "dense masked max over the complete graph against PyG's `EdgeConv` on an edge list",
     "refiner_selected_only_eval": "evaluation with Φ for the selected object only against Φ for every "
                                   "(side, object) pair (whole model, batch 128)",
+    "refiner_folded_eval_b1": "evaluation with Φ's BatchNorms folded into its products (fc1 and skip stacked) "
+                              "against the BatchNorms as they are (whole model, batch 1)",
     "batched_teacher_forcing": "teacher-forced forecasting decoded in one batched call against step by step "
                                "(forecasting stage, batch 128)",
     "bps_table_training_pass": "Φ's products with the BPS once per object (a table row per object and "
