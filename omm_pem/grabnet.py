@@ -234,6 +234,16 @@ class GrabNetRefiner(nn.Module):
         self.head = nn.Linear(width, self.out_features)
         self.fold_in_eval = True
         self._folded: tuple[tuple | None, tuple[torch.Tensor, ...]] | None = None
+        self._fold_inputs: tuple[torch.Tensor, ...] | None = None
+
+    def _apply(self, fn, recurse=True):
+        # .to(), .cuda(), .double() ... replace the tensors: fold again from the new ones
+        self._folded = self._fold_inputs = None
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self._folded = self._fold_inputs = None  # also when a subclass assigns instead of copying
+        super()._load_from_state_dict(*args, **kwargs)
 
     def forward(
         self,
@@ -301,11 +311,14 @@ class GrabNetRefiner(nn.Module):
         return self.head(h)
 
     def _folded_weights(self) -> tuple[torch.Tensor, ...]:
-        """The folded, transposed weights; rebuilt whenever a parameter or a statistic changes
-        (an optimiser step, ``load_state_dict``, a move to another device)."""
-        tensors = (*self.parameters(), *self.buffers())
+        """The folded, transposed weights; rebuilt whenever a parameter or a statistic changes in
+        place (an optimiser step, ``load_state_dict``, training-mode statistics) or the module
+        moves (``.to``)."""
+        if self._fold_inputs is None:  # the tensors the folding reads, until the module moves
+            self._fold_inputs = (*self.parameters(), *self.buffers())
+        tensors = self._fold_inputs
         # tensors made under torch.inference_mode carry no version counter: no cache for them
-        key = None if any(t.is_inference() for t in tensors) else tuple((id(t), t._version) for t in tensors)
+        key = None if any(t.is_inference() for t in tensors) else tuple(t._version for t in tensors)
         if key is None or self._folded is None or self._folded[0] != key:
             with torch.no_grad():
                 weights = (*self._fold_block(self.block1), *self._fold_block(self.block2))

@@ -218,3 +218,17 @@ def test_folded_evaluation_of_a_refiner_built_under_inference_mode():
         folded = phi(*args)
         phi.fold_in_eval = False
         torch.testing.assert_close(folded, phi(*args), rtol=1e-5, atol=1e-5)
+
+
+def test_folded_evaluation_follows_a_move_to_another_dtype():
+    torch.manual_seed(6)
+    phi = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=16).eval()
+    args = [torch.randn(4, 53, 3), torch.randn(4, 4, 3), torch.rand(4, 16), torch.tensor([0, 1, 1, 0])]
+    with torch.no_grad():
+        phi(*args)  # folds in float32
+        phi.double()
+        args[:3] = [a.double() for a in args[:3]]
+        folded = phi(*args)
+        phi.fold_in_eval = False
+        assert folded.dtype == torch.float64
+        torch.testing.assert_close(folded, phi(*args))
