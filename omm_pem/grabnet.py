@@ -242,7 +242,7 @@ class GrabNetRefiner(nn.Module):
         return super()._apply(fn, recurse)
 
     def _load_from_state_dict(self, *args, **kwargs):
-        self._folded = self._fold_inputs = None  # also when a subclass assigns instead of copying
+        self._folded = self._fold_inputs = None  # load_state_dict(assign=True) replaces the tensors
         super()._load_from_state_dict(*args, **kwargs)
 
     def forward(
