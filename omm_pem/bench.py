@@ -7,8 +7,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - inference: the full reconstruction + 20-step forecast at batch 1 (latency) and 128 (throughput);
 - FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
-- peak memory of a batch-128 training step, in a fresh process (CPU: peak resident set size of
-  that process, torch included; CUDA: ``torch.cuda.max_memory_allocated``);
+- peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps, and after the
+  first, in fresh processes (CPU: peak resident set size of that process, torch included; CUDA:
+  ``torch.cuda.max_memory_allocated``);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping);
@@ -227,26 +228,50 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     return out
 
 
-def peak_train_memory_mb(batch_size: int, device: torch.device, runs: int = 5, **config) -> list[float]:
-    """Peak memory of one training step at ``batch_size`` in each of ``runs`` fresh processes (on a
-    CPU the peak resident set size of the same step varies by hundreds of MB between processes)."""
-    return [_peak_train_memory_once(batch_size, device, **config) for _ in range(runs)]
+#: Training steps (forward, backward, Adam step) per fresh process when measuring peak memory. On a
+#: CPU with glibc's allocator the peak resident set keeps rising over the first steps (by about
+#: 400 MB from the first to the fifth on the development machine, with no more live tensors):
+#: freed activations leave holes in the heap that later steps do not fit into. One step alone
+#: would understate what training holds.
+PEAK_STEPS = 5
 
 
-def _peak_train_memory_once(batch_size: int, device: torch.device, **config) -> float:
+def peak_train_memory_mb(batch_size: int, device: torch.device, runs: int = 5, steps: int = PEAK_STEPS,
+                         **config) -> list[list[float]]:
+    """Peak memory after each of ``steps`` training steps at ``batch_size``, in each of ``runs``
+    fresh processes (the peak varies by tens to hundreds of MB between processes): one list of
+    ``steps`` high-water marks per process. (Linux's ``VmHWM`` is recorded lazily and can read a
+    few hundred kB lower after a step than after the one before, so the peak of a process is the
+    largest of its marks.)"""
+    return [_peak_train_memory_once(batch_size, device, steps, **config) for _ in range(runs)]
+
+
+def _peak_train_memory_once(batch_size: int, device: torch.device, steps: int = PEAK_STEPS, **config) -> list[float]:
     code = (
         "import torch\n"
         "from omm_pem.bench import _model_and_batch, _loss_fn, _peak_rss_mb\n"
         f"torch.set_num_threads({torch.get_num_threads()})\n"
         f"device = torch.device({str(device)!r})\n"
         f"model, batch = _model_and_batch({batch_size}, device, **{config!r})\n"
-        "loss = _loss_fn(model, device)(model.train()(batch), batch)['total']\n"
-        "loss.backward()\n"
-        "if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
-        "else: print(_peak_rss_mb())\n"
+        "loss_fn = _loss_fn(model, device)\n"
+        "opt = torch.optim.Adam(model.parameters(), lr=1e-4)\n"
+        "model.train()\n"
+        f"for _ in range({steps}):\n"
+        "    opt.zero_grad(set_to_none=True)\n"
+        "    loss_fn(model(batch), batch)['total'].backward()\n"
+        "    opt.step()\n"
+        "    if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
+        "    else: print(_peak_rss_mb())\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+    return [float(line) for line in out.stdout.strip().splitlines()[-steps:]]
+
+
+def _peak_summary(runs: list[list[float]]) -> dict[str, Any]:
+    """The median over processes of the peak over all steps, and of the first step's peak."""
+    return {"train_b128_peak_mb": statistics.median(max(r) for r in runs),
+            "train_b128_first_step_peak_mb": statistics.median(r[0] for r in runs),
+            "train_b128_peak_mb_runs": runs}
 
 
 def _peak_rss_mb() -> float:
@@ -345,15 +370,15 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                   plain_heads_train_b128_flops_per_sample=plain["flops_per_sample"],
                   plain_heads_train_b128_flop_fraction=plain["flops_per_sample"] * 128 / plain["step"] / rate,
                   plain_heads_parameters=plain["parameters"])
-    peaks = peak_train_memory_mb(128, dev, runs=1 if quick else 5, **model)
-    result["train_b128_peak_mb"], result["train_b128_peak_mb_runs"] = statistics.median(peaks), peaks
-    # The memory-for-time switch: the graph GRUs recomputed in the backward pass.
+    runs = 1 if quick else 5
+    result["train_b128_peak_steps"] = PEAK_STEPS
+    result.update(_peak_summary(peak_train_memory_mb(128, dev, runs=runs, **model)))
+    # The memory-for-time switch: the graph GRUs' gates recomputed in the backward pass.
     other = {**model, "recompute_gru": not model.get("recompute_gru", False)}
     step = train_step(128, dev, repeats, warmup, **other)
-    peaks = peak_train_memory_mb(128, dev, runs=1 if quick else 5, **other)
     result["recompute_gru_variant"] = {
         "recompute_gru": other["recompute_gru"], "train_b128_samples_per_s": step["samples_per_s"],
-        "train_b128_peak_mb": statistics.median(peaks), "train_b128_peak_mb_runs": peaks,
+        **_peak_summary(peak_train_memory_mb(128, dev, runs=runs, **other)),
     }
     result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
     if data:
@@ -391,13 +416,16 @@ def format_report(result: dict[str, Any]) -> str:
                  f"{result['plain_heads_train_b128_flops_per_sample'] / 1e6:.1f} MFLOP/sample, "
                  f"{100 * result['plain_heads_train_b128_flop_fraction']:.1f}% of the matmul rate")
     runs = result.get("train_b128_peak_mb_runs", [])
-    lines.append(f"peak memory, train b128: {result['train_b128_peak_mb']:.0f} MB (median of "
-                 f"{len(runs)} processes: {', '.join(f'{r:.0f}' for r in runs)})")
+    lines.append(f"peak memory, train b128: {result['train_b128_peak_mb']:.0f} MB over "
+                 f"{result.get('train_b128_peak_steps', 1)} steps, {result['train_b128_first_step_peak_mb']:.0f} MB "
+                 f"after the first (median of {len(runs)} processes: "
+                 f"{', '.join(f'{max(r):.0f}' for r in runs)})")
     variant = result.get("recompute_gru_variant")
     if variant:
         lines.append(f"with recompute_gru={variant['recompute_gru']}: train b128 "
                      f"{variant['train_b128_samples_per_s']:.1f} samples/s, peak memory "
-                     f"{variant['train_b128_peak_mb']:.0f} MB")
+                     f"{variant['train_b128_peak_mb']:.0f} MB ({variant['train_b128_first_step_peak_mb']:.0f} MB "
+                     "after the first step)")
     for name, v in result["fast_paths"].items():
         lines.append(f"fast path {name}: {v['fast_s'] * 1e3:.1f} ms vs {v['plain_s'] * 1e3:.1f} ms plain "
                      f"({v['speedup']:.2f}x)")

@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-from torch.utils.checkpoint import checkpoint
 
 from ._checks import check_bool_mask, check_dims
+from .gru_recompute import gru_sequence
 
 __all__ = ["GraphGRU", "complete_graph_edge_index", "edge_messages"]
 
@@ -91,10 +91,11 @@ class GraphGRU(nn.Module):
             device synchronisation per call (counting them); False runs every slot, the plain path
             it is tested against. Default True.
         recompute (bool): while training with gradients, :meth:`encode` keeps only the GRU's
-            input sequence and recomputes the GRU in the backward pass
-            (``torch.utils.checkpoint``): the GRU's gates for every step and node are then not
-            held from the forward to the backward pass, for one more GRU forward per step. The
-            outputs and gradients are unchanged (tested). Default False.
+            input sequence, initial state and outputs for the backward pass and recomputes each
+            step's gates there (:func:`~omm_pem.gru_recompute.gru_sequence`) instead of holding
+            them from the forward to the backward pass: about a sixth of the memory for one more
+            product with the recurrent weights per step. The outputs are bit for bit the same,
+            the gradients equal to rounding (tested). Default False.
 
     Shape:
         - v: (B, T, E, C) for :meth:`encode`, (B, E, C) for :meth:`step`
@@ -191,9 +192,9 @@ class GraphGRU(nn.Module):
         return out, torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
 
     def _sequence(self, seq: torch.Tensor, h0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The GRU over (rows, T, 2C) sequences, recomputed in backward when ``recompute``."""
-        if self.recompute and self.training and torch.is_grad_enabled():
-            return checkpoint(self.gru, seq, h0, use_reentrant=False)
+        """The GRU over (rows, T, 2C) sequences, its gates recomputed in backward when ``recompute``."""
+        if self.recompute and self.training and torch.is_grad_enabled() and seq.shape[1] > 0:
+            return gru_sequence(self.gru, seq, h0)
         return self.gru(seq, h0)
 
     def step(self, v: torch.Tensor, node_mask: torch.Tensor, h: torch.Tensor) -> torch.Tensor:

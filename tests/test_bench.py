@@ -38,6 +38,10 @@ def test_every_stable_key_is_reported(result):
                                          "batched_teacher_forcing",
                                          "bps_table_training_pass"}
     assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
+    for runs in (result["train_b128_peak_mb_runs"], result["recompute_gru_variant"]["train_b128_peak_mb_runs"]):
+        for run in runs:  # the high-water mark after each training step
+            assert len(run) == bench.PEAK_STEPS and min(run) > 0
+    assert result["train_b128_peak_mb"] >= result["train_b128_first_step_peak_mb"] > 0
     variant = result["recompute_gru_variant"]
     assert variant["recompute_gru"] is True and variant["train_b128_peak_mb"] > 0
     assert "recompute_gru=True" in bench.format_report(result)

@@ -53,11 +53,16 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
         ("plain heads (the release's work), batch 128: at least 3x the authors' samples/s",
          f"{plain:.1f} samples/s ({plain / authors:.2f}x)", f"authors: {authors:.0f} samples/s",
          plain >= 3 * authors),
-        ("peak memory of a batch-128 training step: at most 1 GB", f"{b['train_b128_peak_mb']:.0f} MB",
+        ("peak memory of batch-128 training: at most 1 GB", f"{b['train_b128_peak_mb']:.0f} MB",
          f"authors: about {AUTHORS['train_b128_peak_mb']:.0f} MB", b["train_b128_peak_mb"] <= 1024),
         ("MMM parsing at least 2x a plain ElementTree parse", f"{mmm:.1f} against {tree:.1f} MB/s "
          f"({mmm / tree:.1f}x)", "", mmm >= 2 * tree),
     ]  # fmt: skip
+
+
+def _last(run) -> float:
+    """The peak of one process: the largest of its per-step high-water marks (older pages: one number)."""
+    return max(run) if isinstance(run, list) else run
 
 
 DEFAULT_MODEL = "the defaults: the paper's model at KIT MoCap sizes"
@@ -83,9 +88,11 @@ def render_page(b: dict, notes: str | None = None) -> str:
         f"{3 * b['repeats']}); FLOPs are counted with `torch.utils.flop_counter` (a multiply-add is 2); the "
         f"reference rate is this machine's best float32 matrix-multiply rate over n = 512, 1024 and 2048, "
         f"measured at the start and the end of the run: {rate / 1e9:.1f} GFLOP/s.",
-        "- Peak memory: the peak resident set size of a fresh process that builds the model and runs one "
-        "batch-128 training step (torch itself included, about 260 MB), the median over fresh processes "
-        f"({', '.join(f'{r:.0f}' for r in b.get('train_b128_peak_mb_runs', []))} MB).",
+        f"- Peak memory: the peak resident set size of a fresh process that builds the model and trains it for "
+        f"{b.get('train_b128_peak_steps', 1)} steps at batch 128 (forward, backward, Adam; torch itself included, "
+        "about 260 MB), the median over fresh processes "
+        f"({', '.join(f'{_last(r):.0f}' for r in b.get('train_b128_peak_mb_runs', []))} MB); after the first step "
+        f"alone it was {b.get('train_b128_first_step_peak_mb', b['train_b128_peak_mb']):.0f} MB.",
         "", "## Against the targets", "", "| target | measured | reference | met |", "|---|---|---|---|",
     ]  # fmt: skip
     for target, measured, ref, met in targets(b):
@@ -104,12 +111,14 @@ def render_page(b: dict, notes: str | None = None) -> str:
                  f"{100 * b['plain_heads_train_b128_flop_fraction']:.1f} % |")  # fmt: skip
     variant = b.get("recompute_gru_variant")
     if variant:
-        lines += ["", f"With `recompute_gru={variant['recompute_gru']}` (the graph GRUs recomputed in the backward "
-                  "pass instead of keeping their gates), the same batch-128 step runs at "
+        lines += ["", f"With `recompute_gru={variant['recompute_gru']}` (the graph GRUs keep only their inputs and "
+                  "outputs and recompute their gates in the backward pass), the same batch-128 step runs at "
                   f"{variant['train_b128_samples_per_s']:.1f} samples/s with a peak of "
                   f"{variant['train_b128_peak_mb']:.0f} MB (median of "
-                  f"{', '.join(f'{r:.0f}' for r in variant['train_b128_peak_mb_runs'])} MB), against "
-                  f"{b['train_b128_samples_per_s']:.1f} samples/s and {b['train_b128_peak_mb']:.0f} MB above."]
+                  f"{', '.join(f'{_last(r):.0f}' for r in variant['train_b128_peak_mb_runs'])} MB; "
+                  f"{variant.get('train_b128_first_step_peak_mb', variant['train_b128_peak_mb']):.0f} MB after the "
+                  f"first step), against {b['train_b128_samples_per_s']:.1f} samples/s and "
+                  f"{b['train_b128_peak_mb']:.0f} MB above."]
     lines += ["", "## Inference", "", "| batch | time | samples/s | MFLOP/sample |", "|---|---|---|---|",
               f"| 1 | {b['infer_b1_ms']:.1f} ms | {1e3 / b['infer_b1_ms']:.1f} | |",
               f"| 128 | {128 / b['infer_b128_samples_per_s'] * 1e3:.0f} ms | {b['infer_b128_samples_per_s']:.0f} | "

@@ -40,9 +40,10 @@ class ForecasterConfig:
         pack_objects: run Φ on real objects only.
         bps_table: Φ takes its products with each window's BPS once per object
             (``PoseEnsembleModule(bps_table=True)``); False repeats them for every frame and side.
-        recompute_gru: recompute the graph GRUs' whole-window passes in the backward pass instead
-            of keeping their gates (``GraphGRU(recompute=True)``): less memory in training, one
-            more GRU forward per step; the results are the same.
+        recompute_gru: the graph GRUs keep only their inputs and outputs for the backward pass
+            and recompute their gates there (``GraphGRU(recompute=True)``): less memory in
+            training for some more time; the results are the same. Off by default: on a GPU,
+            PyTorch's fused GRU is faster.
     """
 
     num_joints: int = 53

@@ -1,0 +1,103 @@
+"""``gru_sequence``: PyTorch's GRU whose gates are recomputed in the backward pass.
+
+Proven against autograd through ``nn.GRU``: the outputs bit for bit, the gradients of the input,
+the initial state and all four weight tensors to rounding (and by finite differences in float64);
+and what it keeps for the backward pass is exactly its input, initial state and outputs.
+"""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+from omm_pem.gru_recompute import gru_sequence
+
+
+def _case(R, T, I, H, seed, dtype=torch.float32):
+    torch.manual_seed(seed)
+    gru = nn.GRU(I, H, batch_first=True).to(dtype)
+    x = torch.randn(R, T, I, dtype=dtype, requires_grad=True)
+    h0 = torch.randn(1, R, H, dtype=dtype, requires_grad=True)
+    weight = torch.randn(R, T, H, dtype=dtype)  # a loss that weighs every output differently
+    return gru, x, h0, weight
+
+
+def _grads(fn, gru, x, h0, weight):
+    for t in (x, h0, *gru.parameters()):
+        t.grad = None
+    out, last = fn(gru, x, h0)
+    ((out * weight).sum() + last.square().sum()).backward()
+    return out.detach(), last.detach(), [t.grad.clone() for t in (x, h0, *gru.parameters())]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 5), st.integers(1, 6), st.integers(1, 6), st.integers(1, 6), st.integers(0, 2**16))
+def test_equals_autograd_through_nn_gru(R, T, I, H, seed):
+    """Same outputs bit for bit, same gradients to rounding, for any sizes."""
+    gru, x, h0, weight = _case(R, T, I, H, seed)
+    out_a, last_a, grads_a = _grads(lambda g, a, b: g(a, b), gru, x, h0, weight)
+    out_b, last_b, grads_b = _grads(gru_sequence, gru, x, h0, weight)
+    assert torch.equal(out_a, out_b) and torch.equal(last_a, last_b)
+    for a, b in zip(grads_a, grads_b, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+
+
+class _Wrapped(nn.Module):
+    def __init__(self, gru):
+        super().__init__()
+        self.gru = gru
+
+    def forward(self, x, h0):
+        out, last = gru_sequence(self.gru, x, h0)
+        return out.sin().sum() + last.sum()
+
+
+def test_gradients_by_finite_differences():
+    """float64 gradcheck of every input: x, h0 and the four GRU tensors."""
+    gru, x, h0, _ = _case(3, 4, 5, 4, 0, torch.float64)
+    wrapped = _Wrapped(gru)
+    names = [name for name, _ in wrapped.named_parameters()]
+    weights = tuple(p.detach().clone().requires_grad_(True) for p in wrapped.parameters())
+
+    def f(x, h0, *weights):
+        return torch.func.functional_call(wrapped, dict(zip(names, weights, strict=True)), (x, h0))
+
+    assert torch.autograd.gradcheck(f, (x, h0, *weights))
+
+
+def test_keeps_only_inputs_and_outputs_for_the_backward_pass():
+    """What the point of it is: per row, x, h0 and the outputs, never a step's gates."""
+    R, T, I, H = 4, 9, 6, 5
+    gru, x, h0, _ = _case(R, T, I, H, 0)
+    params = {p.data_ptr() for p in gru.parameters()}
+
+    def held(fn):
+        kept = []
+
+        def pack(t):
+            if t.data_ptr() not in params:
+                kept.append(t.numel())
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            fn(gru, x, h0)
+        return sum(kept)
+
+    assert held(gru_sequence) == R * T * I + R * H + R * T * H
+    assert held(lambda g, a, b: g(a, b)) > 3 * R * T * H  # nn.GRU keeps gates for every step
+
+
+@pytest.mark.parametrize(
+    ("make", "x_shape", "h_shape", "match"),
+    [
+        (lambda: nn.GRU(3, 4, num_layers=2, batch_first=True), (2, 3, 3), (1, 2, 4), "one-layer"),
+        (lambda: nn.GRU(3, 4), (2, 3, 3), (1, 2, 4), "batch-first"),
+        (lambda: nn.GRU(3, 4, batch_first=True), (2, 3, 5), (1, 2, 4), r"x: expected \(R, T, 3\)"),
+        (lambda: nn.GRU(3, 4, batch_first=True), (2, 0, 3), (1, 2, 4), "at least one step"),
+        (lambda: nn.GRU(3, 4, batch_first=True), (2, 3, 3), (1, 3, 4), r"h0: expected \(1, 2, 4\)"),
+    ],
+)
+def test_bad_input_is_named(make, x_shape, h_shape, match):
+    with pytest.raises(ValueError, match=match):
+        gru_sequence(make(), torch.randn(x_shape), torch.randn(h_shape))
