@@ -283,3 +283,55 @@ def test_parser_reads_any_well_formed_spelling(tmp_path):
     assert sensor.names == ("a", "b") and sensor.times.tolist() == [0.0, 0.5]
     np.testing.assert_array_equal(sensor.values[0], [[1, 2, 3], [4, 5, 6]])
     assert np.isnan(sensor.values[1, 0]).all() and sensor.values[1, 1].tolist() == [7, 8, 9]
+
+
+def _same_document(a, b) -> None:
+    assert (a.path, a.name, a.version, a.segmentations) == (b.path, b.name, b.version, b.segmentations)
+    assert len(a.motions) == len(b.motions)
+    for m, n in zip(a.motions, b.motions, strict=True):
+        assert (m.name, m.type, m.model_path, m.processor) == (n.name, n.type, n.model_path, n.processor)
+        for s, t in zip(m.sensors, n.sensors, strict=True):
+            assert (s.kind, s.names) == (t.kind, t.names)
+            np.testing.assert_array_equal(s.times, t.times)
+            np.testing.assert_array_equal(s.values, t.values)  # NaN where a marker is absent, in both
+
+
+@pytest.mark.parametrize("drop", [(), (("LWTS", 3, "absent"), ("RWTS", 5, "absent"))])
+def test_fast_marker_path_reads_what_the_element_by_element_path_reads(tmp_path, drop):
+    """MoCapMarker measurements read by bracketing each marker's text (the fast path) give the
+    same document as reading every MarkerPosition element by its own handlers."""
+    from omm_pem.data.mmm import _parse
+
+    rec = write_recording(tmp_path / "rec.xml", frames=25, drop=drop)
+    _same_document(_parse(str(rec.path), fast_markers=True), _parse(str(rec.path), fast_markers=False))
+
+
+@pytest.mark.parametrize("old, new", [
+    ('<MarkerPosition name="C7">', '<Quality>1</Quality><MarkerPosition name="C7">'),  # another element
+    ('<MarkerPosition name="C7">', '<MarkerPosition name="C7"><b/>'),  # an element inside a marker
+])  # fmt: skip
+def test_an_irregular_marker_measurement_is_read_element_by_element(tmp_path, old, new):
+    from omm_pem.data.mmm import _Irregular, _parse
+
+    rec = write_recording(tmp_path / "rec.xml", frames=12)
+    text = rec.path.read_text()
+    assert old in text
+    rec.path.write_text(text.replace(old, new, 1))
+    with pytest.raises(_Irregular):
+        _parse(str(rec.path), fast_markers=True)
+    _same_document(parse_mmm(rec.path), _parse(str(rec.path), fast_markers=False))
+    sensor = parse_mmm(rec.path).motions[0].sensors_of("MoCapMarker")[0]
+    assert np.isfinite(sensor.values).all()  # the extra element is ignored, as it always was
+
+
+def test_a_value_text_may_spread_over_lines(tmp_path):
+    """XML allows any whitespace between the numbers of a value, line breaks included."""
+    rec = write_recording(tmp_path / "rec.xml", frames=6)
+    text = rec.path.read_text()
+    start = text.index("<JointPosition>") + len("<JointPosition>")
+    end = text.index("</JointPosition>", start)
+    numbers = text[start:end].split()
+    text = text[:start] + "\n  ".join(numbers) + "\n" + text[end:]
+    rec.path.write_text(text)
+    kinematic = parse_mmm(rec.path).motions[0].sensors_of("Kinematic")[0]
+    np.testing.assert_array_equal(kinematic.values[0], np.array(numbers, dtype=np.float64))

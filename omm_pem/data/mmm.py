@@ -13,8 +13,12 @@ How it stays safe and fast:
   before anything is expanded. MMM files have no DTD.
 - **Speed.** Expat calls plain Python handlers that only record names, timesteps and the value
   texts; no element tree is built, so neither element objects nor the garbage collector's passes
-  over them cost anything. Numbers are converted in bulk, one :func:`numpy.loadtxt` call per
-  sensor over all its value texts, never one Python ``float`` per value. Each ``Sensor`` is
+  over them cost anything. Inside a MoCapMarker measurement (most of a file's elements) lighter
+  handlers bracket each marker's text in one string per sensor instead of collecting it element
+  by element; anything else inside such a measurement makes :func:`parse_mmm` read the file
+  again the exact way, element by element (both give the same document, ``tests/test_mmm.py``).
+  Numbers are converted in bulk, one :func:`numpy.loadtxt` call per sensor over all its value
+  texts, never one Python ``float`` per value. Each ``Sensor`` is
   converted when it ends. :func:`benchmark_parse` measures this against
   ``xml.etree.ElementTree.parse`` followed by a plain per-element extraction.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import os
 import pyexpat
+import re
 import time
 import xml.etree.ElementTree as ET
 
@@ -48,6 +53,7 @@ __all__ = [
 #: The sensor types the parser reads; others are skipped.
 SENSOR_TYPES = ("ModelPose", "Kinematic", "MoCapMarker")
 _CHUNK = 1 << 20
+_MARKER_TEXT = re.compile("\0([^\1]*)\1")
 
 
 def parse_mmm(path: str | os.PathLike) -> MMMDocument:
@@ -71,6 +77,17 @@ def parse_mmm(path: str | os.PathLike) -> MMMDocument:
         ['1480', 'cucumber_attachment', 'cutting_board_small', 'knife_black', 'kitchen_sideboard']
     """
     path = str(path)
+    try:
+        return _parse(path, fast_markers=True)
+    except _Irregular:  # something the fast marker path does not read exactly: read element by element
+        return _parse(path, fast_markers=False)
+
+
+class _Irregular(Exception):
+    """A MoCapMarker measurement holds more than MarkerPosition elements with number texts."""
+
+
+def _parse(path: str, fast_markers: bool) -> MMMDocument:
     parser = pyexpat.ParserCreate()
     defused = DET.XMLParser(forbid_dtd=True)  # only its handlers are used
     parser.StartDoctypeDeclHandler = defused.defused_start_doctype_decl
@@ -78,7 +95,7 @@ def parse_mmm(path: str | os.PathLike) -> MMMDocument:
     parser.UnparsedEntityDeclHandler = defused.defused_unparsed_entity_decl
     parser.ExternalEntityRefHandler = defused.defused_external_entity_ref_handler
     parser.buffer_text = True
-    handler = _Handler(path, parser)
+    handler = _Handler(path, parser, fast_markers)
     parser.StartElementHandler, parser.EndElementHandler = handler.start, handler.end
     try:
         with open(path, "rb") as fh:
@@ -107,6 +124,7 @@ class _Sensor:
         self.joints: list[str] = []
         self.names: list[str | None] = []  # MoCapMarker: one per MarkerPosition
         self.offsets: list[int] = []  # MoCapMarker: index of each measurement's first marker
+        self.marker_text: list[str] = []  # MoCapMarker, fast path: "\0" text "\1" per marker
         self.leaves: dict[str, list[str | None]] = {
             "ModelPose": {"RootPosition": [], "RootRotation": []},
             "Kinematic": {"JointPosition": []},
@@ -122,6 +140,8 @@ class _Sensor:
         try:
             times = read_times(self.stamps)
             if self.kind == "MoCapMarker":
+                if self.marker_text:  # the fast path's bracketed texts, in document order
+                    self.leaves["MarkerPosition"] = _MARKER_TEXT.findall("".join(self.marker_text))
                 names, values = read_markers(self.names, self.offsets, self.leaves["MarkerPosition"])
                 return MMMSensor(self.kind, times, names, values)
             if self.kind == "ModelPose":
@@ -149,12 +169,13 @@ class _Handler:
     """Expat callbacks. The element path is tracked in ``stack``; the text of a value element is
     collected only while it is open (the character-data handler is switched on for it alone)."""
 
-    def __init__(self, path: str, parser) -> None:
-        self.path, self.parser = path, parser
+    def __init__(self, path: str, parser, fast_markers: bool = False) -> None:
+        self.path, self.parser, self.fast_markers = path, parser, fast_markers
         self.stack: list[str] = []
         self.buf: list[str] = []
         self.text_depth = 0  # depth of the element whose text is being collected
         self.meas_depth = 0  # depth of the open Measurement
+        self.in_marker = False  # fast marker path: a MarkerPosition is open
         self.root: dict[str, str] | None = None
         self.motion: dict | None = None
         self.sensor: _Sensor | None = None
@@ -213,6 +234,9 @@ class _Handler:
                 for texts in sensor.leaves.values():
                     texts.append(None)
             self.meas_depth = depth
+            if sensor.kind == "MoCapMarker" and self.fast_markers:  # see _marker_start
+                self.parser.StartElementHandler, self.parser.EndElementHandler = self._marker_start, self._marker_end
+                self.parser.CharacterDataHandler = sensor.marker_text.append
         elif depth == 4 and tag == "Sensor" and stack[2] == "Sensors":
             count = len(self.motion["sensors"]) + 1
             where = f"Motion {self.motion['name']!r}/Sensor #{count} {attrs.get('type')}"
@@ -236,6 +260,29 @@ class _Handler:
             if self.segment["label"] is None:  # the first Annotation counts
                 self.segment.update(main=attrs.get("main"), target=attrs.get("target"))
                 self._collect_text(depth)
+
+    # -- the fast marker path --------------------------------------------------------------------
+    # A MoCapMarker Measurement holds one MarkerPosition per marker, ~70 % of a file's elements.
+    # Inside one, these two handlers only record each marker's name and bracket its text with
+    # "\0" … "\1" (characters XML cannot hold) in one text per sensor; the texts are cut out of it
+    # when the sensor ends (_Sensor.finish). Anything else inside such a Measurement raises
+    # _Irregular, and parse_mmm reads the file again element by element.
+    def _marker_start(self, tag: str, attrs: dict[str, str]) -> None:
+        if self.in_marker or tag != "MarkerPosition":
+            raise _Irregular(tag)
+        self.in_marker = True
+        self.sensor.names.append(attrs.get("name"))
+        self.sensor.marker_text.append("\0")
+
+    def _marker_end(self, tag: str) -> None:
+        if self.in_marker:  # </MarkerPosition>
+            self.in_marker = False
+            self.sensor.marker_text.append("\1")
+            return
+        self.stack.pop()  # </Measurement>
+        self.meas_depth = 0
+        self.parser.CharacterDataHandler = None
+        self.parser.StartElementHandler, self.parser.EndElementHandler = self.start, self.end
 
     def end(self, tag: str) -> None:
         stack = self.stack

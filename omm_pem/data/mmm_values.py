@@ -8,8 +8,6 @@ functions here turn those lists into arrays. When a text is wrong they raise
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
 __all__ = ["ValueTextError", "read_times", "read_rows", "read_markers", "check_finite"]
@@ -58,8 +56,9 @@ def _float_or_nan(text: str | None) -> float:
 def read_rows(texts: list[str | None], width: int, what: str, of: str = "measurement") -> np.ndarray:
     """Texts of ``width`` whitespace-separated numbers each, as (len(texts), width) float64.
 
-    One ``numpy.loadtxt`` over all the texts at once (it checks the count per text too); the
-    per-text loop runs only to find the offending text when that fails.
+    One ``numpy.loadtxt`` over all the texts at once, a line each (it checks the count per text
+    too); the per-text loop runs only when that fails: to find the offending text, or to read
+    texts whose numbers are spread over several lines.
 
     Raises:
         ValueTextError: for a missing text, a wrong count or a token that is not a number.
@@ -68,12 +67,11 @@ def read_rows(texts: list[str | None], width: int, what: str, of: str = "measure
         return np.zeros((0, width))
     if None not in texts:
         try:
-            rows = np.loadtxt(io.StringIO("\n".join(texts)), dtype=np.float64, comments=None,
-                              ndmin=2)  # fmt: skip
+            rows = np.loadtxt(texts, dtype=np.float64, comments=None, ndmin=2)
             if rows.shape == (len(texts), width):
                 return rows
         except ValueError:
-            pass  # a text with a wrong count or token: found below
+            pass  # a text with a wrong count or token, or a line break inside one: below
     for i, text in enumerate(texts):
         if text is None:
             raise ValueTextError(f"missing <{what}>", i, of)
@@ -86,7 +84,8 @@ def read_rows(texts: list[str | None], width: int, what: str, of: str = "measure
             [float(t) for t in tokens]
         except ValueError:
             raise ValueTextError(f"<{what}> is not numeric: {text.strip()!r}", i, of) from None
-    raise ValueTextError(f"<{what}> values could not be read", 0, of)  # pragma: no cover
+    # every text is well formed, but one spans lines (XML allows any whitespace between numbers)
+    return np.array([text.split() for text in texts], dtype=np.float64).reshape(len(texts), width)
 
 
 def check_finite(values: np.ndarray, what: str, of: str = "measurement") -> None:
