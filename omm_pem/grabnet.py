@@ -102,9 +102,38 @@ class ResBlock(nn.Module):
         h = self.bn2(self.fc2(h), row_weight)
         if self.skip is None:
             skip = _join(x)
-        else:
-            skip = F.leaky_relu(_linear(self.skip, x), act, inplace=True)
-        return F.leaky_relu(skip + h, act, inplace=True)
+            return F.leaky_relu(skip + h, act, inplace=True)
+        # only added to h: its backward needs the sign alone (one byte per value), and the sum can
+        # take its place, so the block's peak holds one (R, Fout) tensor fewer
+        skip = leaky_relu_keeping_sign(_linear(self.skip, x), act)
+        return F.leaky_relu(skip.add_(h), act, inplace=True)
+
+
+class _LeakyReLUSign(torch.autograd.Function):
+    """LeakyReLU that keeps only ``x > 0`` for the backward pass, not a float tensor."""
+
+    @staticmethod
+    def forward(ctx, x, slope):
+        positive = x > 0
+        ctx.save_for_backward(positive)
+        ctx.slope = slope
+        ctx.mark_dirty(x)  # written in place, as F.leaky_relu(inplace=True) would
+        return F.leaky_relu(x, slope, inplace=True)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (positive,) = ctx.saved_tensors
+        return torch.where(positive, grad, grad * ctx.slope), None  # as PyTorch's leaky_relu_backward
+
+
+def leaky_relu_keeping_sign(x: torch.Tensor, slope: float) -> torch.Tensor:
+    """``F.leaky_relu(x, slope)``, in place, whose backward pass keeps one bool per value instead of
+    the float output (PyTorch keeps the output, since it reads its sign). The gradient is bit for
+    bit PyTorch's (``tests/test_grabnet.py``). For a result that is only consumed by additions,
+    which keep nothing, this frees the result itself."""
+    if x.requires_grad and torch.is_grad_enabled():
+        return _LeakyReLUSign.apply(x, slope)
+    return F.leaky_relu(x, slope, inplace=True)
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -147,18 +176,21 @@ def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Ten
     plain = [p for p in parts if isinstance(p, torch.Tensor)]
     if not torch.is_grad_enabled() and len(plain) == len(parts):
         return layer(torch.cat(plain, dim=-1))
-    out, gathered, start = None, [], 0
+    out, weights, start = None, [], 0
     for part in parts:
-        table = part if isinstance(part, torch.Tensor) else part[0]
-        w = layer.weight[:, start : start + table.shape[-1]].t()
-        start += table.shape[-1]
+        width = part.shape[-1] if isinstance(part, torch.Tensor) else part[0].shape[-1]
+        weights.append(layer.weight[:, start : start + width].t())
+        start += width
+    # the gathered table products first: the first of them is the sum's buffer (no extra (R, out))
+    for part, w in zip(parts, weights, strict=True):
+        if not isinstance(part, torch.Tensor):
+            g = torch.mm(part[0], w).index_select(0, part[1])  # (U, out) -> (R, out)
+            out = g if out is None else out.add_(g)
+    for part, w in zip(parts, weights, strict=True):
         if isinstance(part, torch.Tensor):
             out = torch.addmm(layer.bias, part, w) if out is None else out.addmm_(part, w)
-        else:
-            gathered.append(torch.mm(table, w).index_select(0, part[1]))  # (U, out) -> (R, out)
-    for g in gathered:
-        out = g + layer.bias if out is None else out.add_(g)
-    return out
+    tables = any(not isinstance(p, torch.Tensor) for p in parts)
+    return out.add_(layer.bias) if tables else out  # without tables the first addmm added it
 
 
 class GrabNetRefiner(nn.Module):

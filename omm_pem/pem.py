@@ -67,7 +67,12 @@ class ContactClassifier(nn.Module):
         # the (B, S, N+1, F+L+2) input is never built.
         first = self.net[0]
         width = first.in_features - 2
-        entity = F.linear(torch.cat([features, labels], -1), first.weight[:, :width], first.bias)  # (B, N+1, H)
+        F_ = features.shape[-1]
+        if torch.is_grad_enabled():  # W_g g + W_l l: the (B, N+1, F+L) concatenation is never kept
+            entity = torch.addmm(first.bias, features.reshape(B * E, F_), first.weight[:, :F_].t())
+            entity = entity.addmm_(labels.reshape(B * E, -1), first.weight[:, F_:width].t()).view(B, E, -1)
+        else:  # one product is faster
+            entity = F.linear(torch.cat([features, labels], -1), first.weight[:, :width], first.bias)  # (B, N+1, H)
         side_bias = first.weight[:, width:].t()[sides]  # (B, S, H)
         logits = self.net[1:](entity.unsqueeze(1) + side_bias.unsqueeze(2)).squeeze(-1)  # (B, S, N+1)
         real = torch.cat([object_mask, object_mask.new_ones(B, 1)], dim=1)  # (B, N+1)

@@ -8,6 +8,7 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
+from torch.nn import functional as F
 
 from omm_pem import GrabNetRefiner, Skeleton
 from omm_pem.grabnet import MaskedBatchNorm1d, ResBlock
@@ -232,3 +233,24 @@ def test_folded_evaluation_follows_a_move_to_another_dtype():
         phi.fold_in_eval = False
         assert folded.dtype == torch.float64
         torch.testing.assert_close(folded, phi(*args))
+
+
+@given(st.integers(1, 6), st.integers(1, 6), st.sampled_from([0.01, 0.2, 0.5]), st.integers(0, 2**16))
+def test_leaky_relu_keeping_sign_is_pytorchs_with_a_bool_kept(rows, cols, slope, seed):
+    """Outputs and gradients bit for bit those of F.leaky_relu (zeros included), and what it
+    keeps for the backward pass is one bool per value."""
+    from omm_pem.grabnet import leaky_relu_keeping_sign
+
+    torch.manual_seed(seed)
+    x = torch.randn(rows, cols).mul(3).round()  # some exact zeros
+    a, b = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    kept = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: kept.append(t) or t, lambda t: t):
+        out = leaky_relu_keeping_sign(a * 1.0, slope)
+    ref = F.leaky_relu(b * 1.0, slope)
+    assert torch.equal(out, ref)
+    assert [(t.dtype, t.shape) for t in kept] == [(torch.bool, x.shape)]
+    grad = torch.randn(rows, cols)
+    out.backward(grad)
+    ref.backward(grad)
+    assert torch.equal(a.grad, b.grad)

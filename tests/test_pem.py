@@ -193,6 +193,17 @@ def test_contact_classifier_equals_the_concatenated_input(B, N, S, seed):
     out = clf(features, labels, sides, mask)
     torch.testing.assert_close(out[real], plain[real], rtol=1e-5, atol=1e-6)
     assert torch.isneginf(out[~real]).all()
+    with torch.no_grad():  # without gradients the first layer reads the concatenation: the same
+        torch.testing.assert_close(clf(features, labels, sides, mask), out, rtol=1e-5, atol=1e-6)
+    # while training, W_g g + W_l l in place of the concatenation: the same gradients
+    f, lab = features.clone().requires_grad_(True), labels.clone().requires_grad_(True)
+    wrt = [f, lab, *clf.parameters()]
+    weight = torch.randn(B, S, N + 1, generator=g).masked_fill(~real, 0.0)
+    grads = torch.autograd.grad(clf(f, lab, sides, mask).masked_fill(~real, 0.0).mul(weight).sum(), wrt)
+    x = torch.cat([torch.cat([f, lab], -1).unsqueeze(1).expand(B, S, N + 1, 10), x[..., 10:]], -1)
+    ref = torch.autograd.grad(clf.net(x).squeeze(-1).mul(weight).sum(), wrt)
+    for a, b in zip(grads, ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
 @settings(max_examples=10, deadline=None)
