@@ -181,7 +181,7 @@ class GraphGRU(nn.Module):
         seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
         h0 = h.reshape(1, B * E, -1)
         if self.pack_nodes:  # the real nodes' sequences only, scattered back into zeros
-            rows = node_mask.reshape(-1).nonzero().squeeze(1)  # (R,)
+            rows = self.real_rows(node_mask)  # (R,)
             out_r, last_r = self._sequence(seq.index_select(0, rows), h0.index_select(1, rows))
             out = out_r.new_zeros(B * E, T, self.hidden_channels).index_copy(0, rows, out_r)
             last = last_r.new_zeros(1, B * E, self.hidden_channels).index_copy(1, rows, last_r)
@@ -197,15 +197,37 @@ class GraphGRU(nn.Module):
             return gru_sequence(self.gru, seq, h0)
         return self.gru(seq, h0)
 
-    def step(self, v: torch.Tensor, node_mask: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """Advance one step: (B, E, C) encodings and state (B, E, H) -> new state (B, E, H)."""
+    def step(
+        self,
+        v: torch.Tensor,
+        node_mask: torch.Tensor,
+        h: torch.Tensor,
+        rows: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Advance one step: (B, E, C) encodings and state (B, E, H) -> new state (B, E, H).
+
+        Args:
+            rows (Tensor | None): :meth:`real_rows` of ``node_mask``, found once before a rollout:
+                the GRU then runs on the real nodes only (padded slots output zeros either way),
+                without a device synchronisation per step. None runs every slot.
+        """
         self._check(v, node_mask, 3)
         B, E, _ = v.shape
-        m = self.messages(v, node_mask)  # (B, E, 2C)
+        m = self.messages(v, node_mask).reshape(B * E, -1)  # (B·E, 2C)
+        state = h.reshape(B * E, -1)
         g = self.gru  # one step of the same GRU, as a cell: no sequence set-up per call
-        last = torch.gru_cell(m.reshape(B * E, -1), h.reshape(B * E, -1), g.weight_ih_l0, g.weight_hh_l0,
-                              g.bias_ih_l0, g.bias_hh_l0)
-        return torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
+        weights = (g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0)
+        if rows is None:
+            last = torch.gru_cell(m, state, *weights)
+            return torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
+        last = torch.gru_cell(m.index_select(0, rows), state.index_select(0, rows), *weights)
+        return state.new_zeros(B * E, self.hidden_channels).index_copy_(0, rows, last).view(B, E, -1)
+
+    @staticmethod
+    def real_rows(node_mask: torch.Tensor) -> torch.Tensor:
+        """(R,) long: the flat indices ``b · E + j`` of the real nodes, for :meth:`step`'s ``rows``."""
+        check_bool_mask("node_mask", node_mask, 2, "(B, E)")
+        return node_mask.reshape(-1).nonzero().squeeze(1)
 
     def _check(self, v: torch.Tensor, node_mask: torch.Tensor, ndim: int) -> None:
         layout = "(B, T, E, C)" if ndim == 4 else "(B, E, C)"

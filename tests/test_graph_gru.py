@@ -38,18 +38,22 @@ def test_dense_messages_equal_pyg_edgeconv(data):
     torch.testing.assert_close(ha, hb, rtol=0, atol=0)
 
 
-@given(graphs())
-def test_whole_window_encoding_equals_stepping(data):
+@given(graphs(), st.booleans())
+def test_whole_window_encoding_equals_stepping(data, packed):
+    """encode over the window equals stepping one step at a time, on every slot or on the real
+    nodes only (``rows``); padded slots are zeros either way."""
     v, mask = data
     gru, _ = pair()
     out, last = gru.encode(v, mask)
     h = gru.initial_state(gru.messages(v[:, 0], mask))
+    rows = GraphGRU.real_rows(mask) if packed else None
     steps = []
     for t in range(v.shape[1]):
-        h = gru.step(v[:, t], mask, h)
+        h = gru.step(v[:, t], mask, h, rows)
         steps.append(h)
     torch.testing.assert_close(torch.stack(steps, 1), out, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(h, last, rtol=1e-5, atol=1e-6)
+    assert not h[~mask].any()
 
 
 @given(graphs(), st.booleans())

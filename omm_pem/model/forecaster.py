@@ -200,6 +200,7 @@ class BimanualForecaster(nn.Module):
             )  # fmt: skip
             return _stage_output(out, B, T2, sides)
         _, h = self.fc_gru.encode(self.fc_encoder(human, fingers, objects, labels), node_mask)
+        rows = self.fc_gru.real_rows(node_mask) if self.fc_gru.pack_nodes else None  # once, not per step
         prev_h, prev_f, prev_x = human[:, -1], None if fingers is None else fingers[:, -1], objects[:, -1]
         steps: list[HeadOutput] = []
         for k in range(T2):
@@ -217,7 +218,7 @@ class BimanualForecaster(nn.Module):
             if k + 1 < T2:
                 step_f = None if prev_f is None else prev_f[:, None]
                 v = self.fc_encoder(prev_h[:, None], step_f, prev_x[:, None], labels)
-                h = self.fc_gru.step(v[:, 0], node_mask, h)
+                h = self.fc_gru.step(v[:, 0], node_mask, h, rows)
         return _stage_output(steps, B, T2, sides)
 
     def num_parameters(self) -> int:
