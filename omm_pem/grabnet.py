@@ -12,7 +12,10 @@ the second seeing ``X0`` again, and a linear head. An object's BPS is the same i
 refines it (every frame, both sides), so the refiner can take the BPS as a table of U rows with an
 index: each first-layer product ``W_bps BN(BPS)`` is then computed once per table row and gathered,
 and the BatchNorm statistics weight each table row by how often it is used, which gives the
-statistics of the repeated rows exactly. Its input is object-centric: the kept joints of
+statistics of the repeated rows exactly. In evaluation, with its BatchNorms folded into the
+products, the refiner keeps those table products for as long as the table and its weights stay the
+same, so a forecast rollout, which refines with the same BPS at every step, takes them once. Its
+input is object-centric: the kept joints of
 ``y ∘ m`` and the object's markers are expressed relative to the object's centroid c_i, and c_i is
 added back to the predicted arm, so translating the pose and the object by a vector translates the
 refined arm by the same vector (``tests/test_grabnet.py``).
@@ -145,9 +148,8 @@ def _bn_affine(bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
     return sigma, (tau + bn.bias) if bn.affine else tau
 
 
-def _folded_block(x, w, b, v, c, hidden: int, slope: float) -> torch.Tensor:
-    """ResBlock with folded BatchNorms: ``[fc1 | skip]`` as one product, then fc2."""
-    y = torch.addmm(b, x, w)  # (R, H + W)
+def _folded_block(y, v, c, hidden: int, slope: float) -> torch.Tensor:
+    """ResBlock with folded BatchNorms after its first product ``y = [fc1 | skip](x)``, (R, H + W)."""
     inner = F.leaky_relu(y[:, :hidden], slope)
     skip = F.leaky_relu(y[:, hidden:], slope)
     return F.leaky_relu(torch.addmm(c, inner, v).add_(skip), slope, inplace=True)
@@ -267,14 +269,15 @@ class GrabNetRefiner(nn.Module):
         self.fold_in_eval = True
         self._folded: tuple[tuple | None, tuple[torch.Tensor, ...]] | None = None
         self._fold_inputs: tuple[torch.Tensor, ...] | None = None
+        self._bps_cache: tuple | None = None
 
     def _apply(self, fn, recurse=True):
         # .to(), .cuda(), .double() ... replace the tensors: fold again from the new ones
-        self._folded = self._fold_inputs = None
+        self._folded = self._fold_inputs = self._bps_cache = None
         return super()._apply(fn, recurse)
 
     def _load_from_state_dict(self, *args, **kwargs):
-        self._folded = self._fold_inputs = None  # load_state_dict(assign=True) replaces the tensors
+        self._folded = self._fold_inputs = self._bps_cache = None  # load_state_dict(assign=True) replaces them
         super()._load_from_state_dict(*args, **kwargs)
 
     def forward(
@@ -297,9 +300,12 @@ class GrabNetRefiner(nn.Module):
         if self.label_dim:
             parts.append(label)
         if self._can_fold():
-            if self.bps_norm is not None:
-                parts.insert(0, bps if bps_index is None else bps.index_select(0, bps_index))
-            out = self._folded_forward(torch.cat(parts, dim=-1))
+            if self.bps_norm is not None and bps_index is not None:  # the BPS products once per table
+                out = self._folded_forward(torch.cat(parts, dim=-1), self._bps_products(bps), bps_index)
+            else:
+                if self.bps_norm is not None:
+                    parts.insert(0, bps)
+                out = self._folded_forward(torch.cat(parts, dim=-1))
         else:
             out = self._forward(parts, bps, row_weight, bps_index)
         arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
@@ -328,19 +334,49 @@ class GrabNetRefiner(nn.Module):
         return (self.fold_in_eval and not self.training and not torch.is_grad_enabled()
                 and self.block1.skip is not None and self.block2.skip is not None)
 
-    def _folded_forward(self, x0: torch.Tensor) -> torch.Tensor:
+    def _folded_forward(self, x0: torch.Tensor, bps_products: tuple[torch.Tensor, torch.Tensor] | None = None,
+                        bps_index: torch.Tensor | None = None) -> torch.Tensor:
         """The same function as :meth:`_forward` in evaluation, in five products.
 
         With BN(u) = σ ⊙ u + τ (σ = γ / sqrt(var + ε), τ = β − σ μ, running statistics):
         BN(W u + b) = (σ W) u + (σ b + τ), and W_P BN(BPS) = (W_P diag σ) BPS + W_P τ for the BPS
         columns of every product that reads X0. Each block's fc1 and skip read the same input, so
-        they are stacked into one product. ``x0`` holds the raw BPS in place of BN(BPS).
+        they are stacked into one product. ``x0`` holds the raw BPS in place of BN(BPS), or, with
+        ``bps_products`` (:meth:`_bps_products`, a row per table row) and ``bps_index``, only the
+        condition columns: the BPS columns' products are then gathered from the table.
         """
         a = self.block1.negative_slope
         w1, b1, v1, c1, w2, b2, v2, c2 = self._folded_weights()
-        h = _folded_block(x0, w1, b1, v1, c1, self.block1.fc1.out_features, a)
-        h = _folded_block(torch.cat([x0, h], dim=-1), w2, b2, v2, c2, self.block2.fc1.out_features, a)
+        H1, H2 = self.block1.fc1.out_features, self.block2.fc1.out_features
+        if bps_products is None:
+            h = _folded_block(torch.addmm(b1, x0, w1), v1, c1, H1, a)
+            h = _folded_block(torch.addmm(b2, torch.cat([x0, h], dim=-1), w2), v2, c2, H2, a)
+            return self.head(h)
+        P = self.bps_size
+        first, second = (t.index_select(0, bps_index) for t in bps_products)  # (R, H + W) each
+        h = _folded_block(first.addmm_(x0, w1[P:]), v1, c1, H1, a)
+        h = _folded_block(second.addmm_(torch.cat([x0, h], dim=-1), w2[P:]), v2, c2, H2, a)
         return self.head(h)
+
+    def _bps_products(self, table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both blocks' folded first-layer products with the BPS columns, biases included, for
+        each row of a (U, P) table: (U, H + W) twice. Kept while the same table (the same memory,
+        shape and strides, unchanged in place) and the folded weights stay, so that a rollout,
+        which refines with the same BPS at every step, takes them once. The cache holds the table
+        itself, so its memory cannot be reused by another tensor while it is cached."""
+        weights = self._folded_weights()
+        key = (table.data_ptr(), tuple(table.shape), table.stride(), table.dtype, table.device)
+        cached = self._bps_cache
+        inference = table.is_inference()  # inference tensors carry no version counter: no cache
+        if (not inference and cached is not None and cached[0] == key and cached[1] is weights
+                and cached[2] == table._version):
+            return cached[4]
+        w1, b1, _, _, w2, b2, _, _ = weights
+        P = self.bps_size
+        products = (torch.addmm(b1, table, w1[:P]), torch.addmm(b2, table, w2[:P]))
+        if not inference:
+            self._bps_cache = (key, weights, table._version, table, products)
+        return products
 
     def _folded_weights(self) -> tuple[torch.Tensor, ...]:
         """The folded, transposed weights; rebuilt whenever a parameter or a statistic changes in

@@ -321,9 +321,14 @@ class PoseEnsembleModule(nn.Module):
         N = objects.shape[1]
         b_idx = torch.arange(B, device=chosen.device).view(B, 1).expand(B, S).reshape(-1)
         n_idx = chosen.clamp(max=N - 1).reshape(-1)
+        table = None
         if bps is not None:
-            bps = bps[b_idx if bps_index is None else bps_index[b_idx], n_idx]  # (B·S, P)
-        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1))
+            windows = b_idx if bps_index is None else bps_index[b_idx]
+            if self.bps_table:  # rows of the (B'·N, P) table: Φ can keep its products with it over a rollout
+                bps, table = bps.flatten(0, 1), windows * N + n_idx
+            else:
+                bps = bps[windows, n_idx]  # (B·S, P)
+        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=table)
         return refined.view(B, S, -1)
 
     def _apply_side(self, pose, fingers, side, arm, no_contact, exact):

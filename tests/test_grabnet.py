@@ -254,3 +254,39 @@ def test_leaky_relu_keeping_sign_is_pytorchs_with_a_bool_kept(rows, cols, slope,
     out.backward(grad)
     ref.backward(grad)
     assert torch.equal(a.grad, b.grad)
+
+
+def test_folded_bps_products_are_kept_over_a_rollout_and_follow_every_change():
+    """With a BPS table in evaluation, Φ takes its products with the table once and gathers them
+    (the same arms as the plain path); they are taken again when the table changes in place, when
+    another table comes, or when the weights change, never reused for the wrong input."""
+    torch.manual_seed(7)
+    phi = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=16, fingers=19)
+    R = 6
+    context, markers, side = torch.randn(R, 53, 3), torch.randn(R, 4, 3), torch.randint(0, 2, (R,))
+    table, index = torch.rand(3, 16), torch.randint(0, 3, (R,))
+
+    def check(table):
+        phi.eval()
+        with torch.no_grad():
+            folded = phi(context, markers, table, side, bps_index=index)
+            phi.fold_in_eval = False
+            plain = phi(context, markers, table[index], side)
+            phi.fold_in_eval = True
+        torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5)
+        return phi._bps_cache[4]
+
+    first = check(table)
+    assert check(table) is first  # a rollout step: the same products
+    assert check(table.view(3, 16)) is first  # another view of the same memory
+    table.add_(0.5)  # changed in place
+    assert check(table) is not first
+    assert check(torch.rand(3, 16)) is not first  # another table
+    again = check(table)
+    phi.train()
+    opt = torch.optim.SGD(phi.parameters(), lr=0.1)
+    phi(context, markers, table, side, bps_index=index).square().mean().backward()
+    opt.step()  # new weights and statistics
+    assert check(table) is not again
+    with torch.inference_mode():  # no version counter: taken on every call, still right
+        check(torch.rand(3, 16))
