@@ -267,18 +267,8 @@ class GrabNetRefiner(nn.Module):
         self.block2 = ResBlock(width + in0, width, hidden)
         self.head = nn.Linear(width, self.out_features)
         self.fold_in_eval = True
-        self._folded: tuple[tuple | None, tuple[torch.Tensor, ...]] | None = None
-        self._fold_inputs: tuple[torch.Tensor, ...] | None = None
-        self._bps_cache: tuple | None = None
-
-    def _apply(self, fn, recurse=True):
-        # .to(), .cuda(), .double() ... replace the tensors: fold again from the new ones
-        self._folded = self._fold_inputs = self._bps_cache = None
-        return super()._apply(fn, recurse)
-
-    def _load_from_state_dict(self, *args, **kwargs):
-        self._folded = self._fold_inputs = self._bps_cache = None  # load_state_dict(assign=True) replaces them
-        super()._load_from_state_dict(*args, **kwargs)
+        self._folded: tuple | None = None  # see _folded_weights
+        self._bps_cache: tuple | None = None  # see _bps_products
 
     def forward(
         self,
@@ -300,12 +290,14 @@ class GrabNetRefiner(nn.Module):
         if self.label_dim:
             parts.append(label)
         if self._can_fold():
+            weights = self._folded_weights()
             if self.bps_norm is not None and bps_index is not None:  # the BPS products once per table
-                out = self._folded_forward(torch.cat(parts, dim=-1), self._bps_products(bps), bps_index)
+                products = self._bps_products(bps, weights)
+                out = self._folded_forward(torch.cat(parts, dim=-1), weights, products, bps_index)
             else:
                 if self.bps_norm is not None:
                     parts.insert(0, bps)
-                out = self._folded_forward(torch.cat(parts, dim=-1))
+                out = self._folded_forward(torch.cat(parts, dim=-1), weights)
         else:
             out = self._forward(parts, bps, row_weight, bps_index)
         arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
@@ -334,7 +326,8 @@ class GrabNetRefiner(nn.Module):
         return (self.fold_in_eval and not self.training and not torch.is_grad_enabled()
                 and self.block1.skip is not None and self.block2.skip is not None)
 
-    def _folded_forward(self, x0: torch.Tensor, bps_products: tuple[torch.Tensor, torch.Tensor] | None = None,
+    def _folded_forward(self, x0: torch.Tensor, weights: tuple[torch.Tensor, ...],
+                        bps_products: tuple[torch.Tensor, torch.Tensor] | None = None,
                         bps_index: torch.Tensor | None = None) -> torch.Tensor:
         """The same function as :meth:`_forward` in evaluation, in five products.
 
@@ -346,7 +339,7 @@ class GrabNetRefiner(nn.Module):
         condition columns: the BPS columns' products are then gathered from the table.
         """
         a = self.block1.negative_slope
-        w1, b1, v1, c1, w2, b2, v2, c2 = self._folded_weights()
+        w1, b1, v1, c1, w2, b2, v2, c2 = weights  # _folded_weights()
         H1, H2 = self.block1.fc1.out_features, self.block2.fc1.out_features
         if bps_products is None:
             h = _folded_block(torch.addmm(b1, x0, w1), v1, c1, H1, a)
@@ -358,13 +351,12 @@ class GrabNetRefiner(nn.Module):
         h = _folded_block(second.addmm_(torch.cat([x0, h], dim=-1), w2[P:]), v2, c2, H2, a)
         return self.head(h)
 
-    def _bps_products(self, table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _bps_products(self, table: torch.Tensor, weights: tuple) -> tuple[torch.Tensor, torch.Tensor]:
         """Both blocks' folded first-layer products with the BPS columns, biases included, for
         each row of a (U, P) table: (U, H + W) twice. Kept while the same table (the same memory,
         shape and strides, unchanged in place) and the folded weights stay, so that a rollout,
         which refines with the same BPS at every step, takes them once. The cache holds the table
         itself, so its memory cannot be reused by another tensor while it is cached."""
-        weights = self._folded_weights()
         key = (table.data_ptr(), tuple(table.shape), table.stride(), table.dtype, table.device)
         cached = self._bps_cache
         inference = table.is_inference()  # inference tensors carry no version counter: no cache
@@ -379,19 +371,31 @@ class GrabNetRefiner(nn.Module):
         return products
 
     def _folded_weights(self) -> tuple[torch.Tensor, ...]:
-        """The folded, transposed weights; rebuilt whenever a parameter or a statistic changes in
-        place (an optimiser step, ``load_state_dict``, training-mode statistics) or the module
-        moves (``.to``)."""
-        if self._fold_inputs is None:  # the tensors the folding reads, until the module moves
-            self._fold_inputs = (*self.parameters(), *self.buffers())
-        tensors = self._fold_inputs
-        # tensors made under torch.inference_mode carry no version counter: no cache for them
-        key = None if any(t.is_inference() for t in tensors) else tuple(t._version for t in tensors)
-        if key is None or self._folded is None or self._folded[0] != key:
+        """The folded, transposed weights; rebuilt whenever a tensor they are made from changes in
+        place (an optimiser step, ``load_state_dict``, training-mode statistics) or is replaced
+        (``.to``, an assigned parameter)."""
+        sources = self._fold_sources()
+        versions = None if any(t.is_inference() for t in sources) else tuple(t._version for t in sources)
+        cached = self._folded  # (sources, versions, weights); the sources held, so their ids stay theirs
+        if (versions is None or cached is None or cached[1] != versions
+                or any(a is not b for a, b in zip(cached[0], sources, strict=True))):
             with torch.no_grad():
                 weights = (*self._fold_block(self.block1), *self._fold_block(self.block2))
-            self._folded = (key, tuple(w.contiguous() for w in weights))
-        return self._folded[1]
+            cached = (sources, versions, tuple(w.contiguous() for w in weights))
+            # tensors made under torch.inference_mode carry no version counter: no cache for them
+            self._folded = None if versions is None else cached
+        return cached[2]
+
+    def _fold_sources(self) -> tuple[torch.Tensor, ...]:
+        """Every tensor the folded weights are made from."""
+        out: list[torch.Tensor] = []
+        for bn in (self.bps_norm, self.block1.bn1, self.block1.bn2, self.block2.bn1, self.block2.bn2):
+            if bn is not None:
+                out += [bn.running_mean, bn.running_var] + ([bn.weight, bn.bias] if bn.affine else [])
+        for layer in (self.block1.fc1, self.block1.fc2, self.block1.skip,
+                      self.block2.fc1, self.block2.fc2, self.block2.skip):
+            out += [layer.weight, layer.bias]
+        return tuple(out)
 
     def _fold_block(self, block: ResBlock) -> tuple[torch.Tensor, ...]:
         sigma1, tau1 = _bn_affine(block.bn1)

@@ -175,7 +175,7 @@ def test_refiner_bps_table_equals_the_repeated_rows():
 def test_folded_evaluation_equals_the_batchnorms_and_follows_parameter_changes():
     """In evaluation without gradients Φ runs with its BatchNorms folded into the products: the same
     arms as the plain path (``fold_in_eval=False``), also after the weights or the statistics change
-    (an optimiser step, a state dict loaded), and with a BPS table."""
+    (an optimiser step, a state dict loaded, a parameter or buffer assigned), and with a BPS table."""
     torch.manual_seed(4)
     phi = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=16, fingers=19)
     R = 9
@@ -201,6 +201,10 @@ def test_folded_evaluation_equals_the_batchnorms_and_follows_parameter_changes()
         torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5)
     other = GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=16, fingers=19)
     phi.load_state_dict(other.state_dict())
+    folded, plain = both()
+    torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5)
+    phi.block2.fc2.weight = torch.nn.Parameter(torch.randn_like(phi.block2.fc2.weight))  # assigned, not copied
+    phi.block1.bn1.running_var = torch.rand_like(phi.block1.bn1.running_var) + 0.5
     folded, plain = both()
     torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5)
     table, index = torch.rand(3, 16), torch.randint(0, 3, (R,))
