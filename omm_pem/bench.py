@@ -71,6 +71,21 @@ def matmul_rate(device: torch.device, sizes: tuple[int, ...] = (512, 1024, 2048)
     return best
 
 
+def _addmm_flops(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+    """``self + a @ b``: 2·m·k·n, as ``torch.utils.flop_counter`` counts ``addmm``."""
+    (m, k), n = a_shape, b_shape[1]
+    return 2 * m * k * n
+
+
+def flop_counter():
+    """``torch.utils.flop_counter.FlopCounterMode`` that also counts the in-place ``addmm_`` (the
+    model accumulates products into one buffer with it; PyTorch's counter has no formula for it
+    and would count those products as zero)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    return FlopCounterMode(display=False, custom_mapping={torch.ops.aten.addmm_: _addmm_flops})
+
+
 def _model_and_batch(batch_size: int, device: torch.device, **config):
     from .data.random_batch import random_batch
     from .model import BimanualForecaster, ForecasterConfig
@@ -92,8 +107,6 @@ def _loss_fn(model, device):
 
 def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int, **config) -> dict[str, float]:
     """Median forward, backward and optimiser times of one training step, and FLOPs per sample."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     from .graph_gru import GraphGRU
 
     model, batch = _model_and_batch(batch_size, device, **config)
@@ -122,7 +135,7 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
     recompute = [m.recompute for m in grus]
     for m in grus:
         m.recompute = False
-    with FlopCounterMode(display=False) as counter:
+    with flop_counter() as counter:
         loss = loss_fn(model(batch), batch)["total"]
         loss.backward()
     for m, flag in zip(grus, recompute, strict=True):
@@ -137,13 +150,11 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
 
 def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, **config) -> dict[str, float]:
     """Median time of the full reconstruction + forecast in evaluation mode."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     model, batch = _model_and_batch(batch_size, device, **config)
     model.eval()
     with torch.inference_mode():
         seconds = _median_time(lambda: model(batch), device, repeats, warmup)
-        with FlopCounterMode(display=False) as counter:
+        with flop_counter() as counter:
             model(batch)
     return {"seconds": seconds, "samples_per_s": batch_size / seconds,
             "flops_per_sample": counter.get_total_flops() / batch_size}

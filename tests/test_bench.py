@@ -90,3 +90,14 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     rows = page.targets(result)
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
     assert f"{result['infer_b1_ms']:.1f} ms" in text
+
+
+def test_flop_counter_counts_in_place_products_as_their_out_of_place_form():
+    import torch
+
+    a, b, c = torch.randn(4, 5), torch.randn(5, 6), torch.randn(4, 6)
+    with bench.flop_counter() as counted:
+        torch.addmm(c, a, b)
+    with bench.flop_counter() as in_place:
+        c.clone().addmm_(a, b)
+    assert counted.get_total_flops() == in_place.get_total_flops() == 2 * 4 * 5 * 6
