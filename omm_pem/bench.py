@@ -7,9 +7,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - inference: the full reconstruction + 20-step forecast at batch 1 (latency) and 128 (throughput);
 - FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
-- peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps, and after the
-  first, in fresh processes (CPU: peak resident set size of that process, torch included; CUDA:
-  ``torch.cuda.max_memory_allocated``);
+- peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
+  ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
+  process, torch included; CUDA: ``torch.cuda.max_memory_allocated``);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping);
@@ -382,14 +382,15 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                   plain_heads_train_b128_flop_fraction=plain["flops_per_sample"] * 128 / plain["step"] / rate,
                   plain_heads_parameters=plain["parameters"])
     runs = 1 if quick else 5
-    result["train_b128_peak_steps"] = PEAK_STEPS
-    result.update(_peak_summary(peak_train_memory_mb(128, dev, runs=runs, **model)))
+    steps = 3 if quick else PEAK_STEPS
+    result["train_b128_peak_steps"] = steps
+    result.update(_peak_summary(peak_train_memory_mb(128, dev, runs=runs, steps=steps, **model)))
     # The memory-for-time switch: the graph GRUs' gates recomputed in the backward pass.
     other = {**model, "recompute_gru": not model.get("recompute_gru", False)}
     step = train_step(128, dev, repeats, warmup, **other)
     result["recompute_gru_variant"] = {
         "recompute_gru": other["recompute_gru"], "train_b128_samples_per_s": step["samples_per_s"],
-        **_peak_summary(peak_train_memory_mb(128, dev, runs=runs, **other)),
+        **_peak_summary(peak_train_memory_mb(128, dev, runs=runs, steps=steps, **other)),
     }
     result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
     if data:

@@ -40,7 +40,7 @@ def test_every_stable_key_is_reported(result):
     assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
     for runs in (result["train_b128_peak_mb_runs"], result["recompute_gru_variant"]["train_b128_peak_mb_runs"]):
         for run in runs:  # the high-water mark after each training step
-            assert len(run) == bench.PEAK_STEPS and min(run) > 0
+            assert len(run) == result["train_b128_peak_steps"] == 3 and min(run) > 0  # quick
     assert result["train_b128_peak_mb"] >= result["train_b128_first_step_peak_mb"] > 0
     variant = result["recompute_gru_variant"]
     assert variant["recompute_gru"] is True and variant["train_b128_peak_mb"] > 0
