@@ -67,10 +67,10 @@ class ContactClassifier(nn.Module):
         # the (B, S, N+1, F+L+2) input is never built.
         first = self.net[0]
         width = first.in_features - 2
-        F_ = features.shape[-1]
+        f = features.shape[-1]
         if torch.is_grad_enabled():  # W_g g + W_l l: the (B, N+1, F+L) concatenation is never kept
-            entity = torch.addmm(first.bias, features.reshape(B * E, F_), first.weight[:, :F_].t())
-            entity = entity.addmm_(labels.reshape(B * E, -1), first.weight[:, F_:width].t()).view(B, E, -1)
+            entity = torch.addmm(first.bias, features.reshape(B * E, f), first.weight[:, :f].t())
+            entity = entity.addmm_(labels.reshape(B * E, -1), first.weight[:, f:width].t()).view(B, E, -1)
         else:  # one product is faster
             entity = F.linear(torch.cat([features, labels], -1), first.weight[:, :width], first.bias)  # (B, N+1, H)
         side_bias = first.weight[:, width:].t()[sides]  # (B, S, H)
@@ -321,14 +321,14 @@ class PoseEnsembleModule(nn.Module):
         N = objects.shape[1]
         b_idx = torch.arange(B, device=chosen.device).view(B, 1).expand(B, S).reshape(-1)
         n_idx = chosen.clamp(max=N - 1).reshape(-1)
-        table = None
+        rows = None
         if bps is not None:
             windows = b_idx if bps_index is None else bps_index[b_idx]
             if self.bps_table:  # rows of the (B'·N, P) table: Φ can keep its products with it over a rollout
-                bps, table = bps.flatten(0, 1), windows * N + n_idx
+                bps, rows = bps.flatten(0, 1), windows * N + n_idx
             else:
                 bps = bps[windows, n_idx]  # (B·S, P)
-        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=table)
+        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=rows)
         return refined.view(B, S, -1)
 
     def _apply_side(self, pose, fingers, side, arm, no_contact, exact):

@@ -167,7 +167,8 @@ class _Sensor:
 
 class _Handler:
     """Expat callbacks. The element path is tracked in ``stack``; the text of a value element is
-    collected only while it is open (the character-data handler is switched on for it alone)."""
+    collected only while it is open (the character-data handler is switched on for it alone), or,
+    on the fast marker path, for a whole MoCapMarker measurement with each marker's text bracketed."""
 
     def __init__(self, path: str, parser, fast_markers: bool = False) -> None:
         self.path, self.parser, self.fast_markers = path, parser, fast_markers
