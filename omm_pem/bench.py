@@ -23,6 +23,7 @@ synchronise the device around each measured region.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -148,14 +149,24 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
     return result
 
 
+def _new_data(batch, calls: int):
+    """``calls`` batches equal to ``batch``, each with its own BPS tensor: Φ keeps its products with
+    a BPS table for as long as the same tensor comes back (a rollout), so timing the same batch
+    over and over would credit it with work that new data does not spare."""
+    if batch.bps is None:
+        return iter([batch] * calls)
+    return iter([dataclasses.replace(batch, bps=batch.bps.clone()) for _ in range(calls)])
+
+
 def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, **config) -> dict[str, float]:
-    """Median time of the full reconstruction + forecast in evaluation mode."""
+    """Median time of the full reconstruction + forecast in evaluation mode, on new data each call."""
     model, batch = _model_and_batch(batch_size, device, **config)
     model.eval()
+    batches = _new_data(batch, warmup + repeats + 1)
     with torch.inference_mode():
-        seconds = _median_time(lambda: model(batch), device, repeats, warmup)
+        seconds = _median_time(lambda: model(next(batches)), device, repeats, warmup)
         with flop_counter() as counter:
-            model(batch)
+            model(next(batches))
     return {"seconds": seconds, "samples_per_s": batch_size / seconds,
             "flops_per_sample": counter.get_total_flops() / batch_size}
 
@@ -195,19 +206,21 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     one.eval()
     pem = model.fc_heads.pem
     with torch.inference_mode():
-        fast = _median_time(lambda: model(batch), device, repeats, warmup)
+        batches = _new_data(batch, 2 * (repeats + warmup))
+        fast = _median_time(lambda: model(next(batches)), device, repeats, warmup)
         pem.selected_in_eval = False  # the plain path: Φ for every (side, object) pair
         try:
-            slow = _median_time(lambda: model(batch), device, repeats, warmup)
+            slow = _median_time(lambda: model(next(batches)), device, repeats, warmup)
         finally:
             pem.selected_in_eval = True
         out["refiner_selected_only_eval"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
         refiners = [m for m in one.modules() if isinstance(m, GrabNetRefiner)]
-        fast = _median_time(lambda: one(one_batch), device, 3 * repeats, warmup)
+        ones = _new_data(one_batch, 2 * (3 * repeats + warmup))
+        fast = _median_time(lambda: one(next(ones)), device, 3 * repeats, warmup)
         for m in refiners:
             m.fold_in_eval = False  # the plain path: the BatchNorms as they are
         try:
-            slow = _median_time(lambda: one(one_batch), device, 3 * repeats, warmup)
+            slow = _median_time(lambda: one(next(ones)), device, 3 * repeats, warmup)
         finally:
             for m in refiners:
                 m.fold_in_eval = True

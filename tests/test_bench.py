@@ -101,3 +101,19 @@ def test_flop_counter_counts_in_place_products_as_their_out_of_place_form():
     with bench.flop_counter() as in_place:
         c.clone().addmm_(a, b)
     assert counted.get_total_flops() == in_place.get_total_flops() == 2 * 4 * 5 * 6
+
+
+def test_inference_is_measured_on_new_data_each_call():
+    """Φ keeps its products with a BPS table while the same tensor comes back; the benchmark gives
+    every call its own BPS, so its FLOPs are those of a first call on new data."""
+    import torch
+
+    model, batch = bench._model_and_batch(2, torch.device("cpu"), **TINY)
+    copies = list(bench._new_data(batch, 3))
+    assert len({c.bps.data_ptr() for c in copies} | {batch.bps.data_ptr()}) == 4
+    assert all(torch.equal(c.bps, batch.bps) and c.human is batch.human for c in copies)
+    model.eval()
+    with torch.inference_mode(), bench.flop_counter() as first:
+        model(batch)
+    measured = bench.inference(2, torch.device("cpu"), repeats=2, warmup=1, **TINY)
+    assert measured["flops_per_sample"] == first.get_total_flops() / 2
