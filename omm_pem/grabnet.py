@@ -291,12 +291,14 @@ class GrabNetRefiner(nn.Module):
             parts.append(label)
         if self._can_fold():
             weights = self._folded_weights()
-            if self.bps_norm is not None and bps_index is not None:  # the BPS products once per table
+            # the BPS products once per table, kept over a rollout; an inference tensor cannot be
+            # kept (no version counter), and its whole table at every step would cost more than its rows
+            if self.bps_norm is not None and bps_index is not None and not bps.is_inference():
                 products = self._bps_products(bps, weights)
                 out = self._folded_forward(torch.cat(parts, dim=-1), weights, products, bps_index)
             else:
                 if self.bps_norm is not None:
-                    parts.insert(0, bps)
+                    parts.insert(0, bps if bps_index is None else bps.index_select(0, bps_index))
                 out = self._folded_forward(torch.cat(parts, dim=-1), weights)
         else:
             out = self._forward(parts, bps, row_weight, bps_index)
@@ -356,18 +358,16 @@ class GrabNetRefiner(nn.Module):
         each row of a (U, P) table: (U, H + W) twice. Kept while the same table (the same memory,
         shape and strides, unchanged in place) and the folded weights stay, so that a rollout,
         which refines with the same BPS at every step, takes them once. The cache holds the table
-        itself, so its memory cannot be reused by another tensor while it is cached."""
+        itself, so its memory cannot be reused by another tensor while it is cached. Not for an
+        inference tensor (it has no version counter to tell a change)."""
         key = (table.data_ptr(), tuple(table.shape), table.stride(), table.dtype, table.device)
         cached = self._bps_cache
-        inference = table.is_inference()  # inference tensors carry no version counter: no cache
-        if (not inference and cached is not None and cached[0] == key and cached[1] is weights
-                and cached[2] == table._version):
+        if cached is not None and cached[0] == key and cached[1] is weights and cached[2] == table._version:
             return cached[4]
         w1, b1, _, _, w2, b2, _, _ = weights
         P = self.bps_size
         products = (torch.addmm(b1, table, w1[:P]), torch.addmm(b2, table, w2[:P]))
-        if not inference:
-            self._bps_cache = (key, weights, table._version, table, products)
+        self._bps_cache = (key, weights, table._version, table, products)
         return products
 
     def _folded_weights(self) -> tuple[torch.Tensor, ...]:

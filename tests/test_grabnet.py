@@ -292,5 +292,7 @@ def test_folded_bps_products_are_kept_over_a_rollout_and_follow_every_change():
     phi(context, markers, table, side, bps_index=index).square().mean().backward()
     opt.step()  # new weights and statistics
     assert check(table) is not again
-    with torch.inference_mode():  # no version counter: taken on every call, still right
+    before = phi._bps_cache
+    with torch.inference_mode():  # no version counter: the rows are gathered as without a table
         check(torch.rand(3, 16))
+    assert phi._bps_cache is before
