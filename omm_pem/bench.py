@@ -205,8 +205,9 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     one, one_batch = _model_and_batch(1, device, **config)
     one.eval()
     pem = model.fc_heads.pem
+    batches = _new_data(batch, 2 * (repeats + warmup))  # made outside inference mode, as a loader's are
+    ones = _new_data(one_batch, 2 * (3 * repeats + warmup))
     with torch.inference_mode():
-        batches = _new_data(batch, 2 * (repeats + warmup))
         fast = _median_time(lambda: model(next(batches)), device, repeats, warmup)
         pem.selected_in_eval = False  # the plain path: Φ for every (side, object) pair
         try:
@@ -215,7 +216,6 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
             pem.selected_in_eval = True
         out["refiner_selected_only_eval"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
         refiners = [m for m in one.modules() if isinstance(m, GrabNetRefiner)]
-        ones = _new_data(one_batch, 2 * (3 * repeats + warmup))
         fast = _median_time(lambda: one(next(ones)), device, 3 * repeats, warmup)
         for m in refiners:
             m.fold_in_eval = False  # the plain path: the BatchNorms as they are
