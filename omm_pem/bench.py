@@ -253,8 +253,8 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
 
 
 #: Training steps (forward, backward, Adam step) per fresh process when measuring peak memory. On a
-#: CPU with glibc's allocator the peak resident set keeps rising over the first steps (by about
-#: 400 MB from the first to the fifth on the development machine, with no more live tensors):
+#: CPU with glibc's allocator the peak resident set keeps rising over the first steps (by 100–200 MB
+#: from the first to the fifth on the development machine, with no more live tensors):
 #: freed activations leave holes in the heap that later steps do not fit into. One step alone
 #: would understate what training holds.
 PEAK_STEPS = 5

@@ -60,11 +60,6 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     ]  # fmt: skip
 
 
-def _last(run) -> float:
-    """The peak of one process: the largest of its per-step high-water marks (older pages: one number)."""
-    return max(run) if isinstance(run, list) else run
-
-
 DEFAULT_MODEL = "the defaults: the paper's model at KIT MoCap sizes"
 
 
@@ -91,7 +86,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
         f"- Peak memory: the peak resident set size of a fresh process that builds the model and trains it for "
         f"{b.get('train_b128_peak_steps', 1)} steps at batch 128 (forward, backward, Adam; torch itself included, "
         "about 260 MB), the median over fresh processes "
-        f"({', '.join(f'{_last(r):.0f}' for r in b.get('train_b128_peak_mb_runs', []))} MB); after the first step "
+        f"({', '.join(f'{max(r):.0f}' for r in b.get('train_b128_peak_mb_runs', []))} MB); after the first step "
         f"alone it was {b.get('train_b128_first_step_peak_mb', b['train_b128_peak_mb']):.0f} MB.",
         "", "## Against the targets", "", "| target | measured | reference | met |", "|---|---|---|---|",
     ]  # fmt: skip
@@ -115,7 +110,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
                   "outputs and recompute their gates in the backward pass), the same batch-128 step runs at "
                   f"{variant['train_b128_samples_per_s']:.1f} samples/s with a peak of "
                   f"{variant['train_b128_peak_mb']:.0f} MB (median of "
-                  f"{', '.join(f'{_last(r):.0f}' for r in variant['train_b128_peak_mb_runs'])} MB; "
+                  f"{', '.join(f'{max(r):.0f}' for r in variant['train_b128_peak_mb_runs'])} MB; "
                   f"{variant.get('train_b128_first_step_peak_mb', variant['train_b128_peak_mb']):.0f} MB after the "
                   f"first step), against {b['train_b128_samples_per_s']:.1f} samples/s and "
                   f"{b['train_b128_peak_mb']:.0f} MB above."]
