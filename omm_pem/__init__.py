@@ -7,6 +7,7 @@ from .data.batch import Batch, validate_batch
 from .evaluate import Results, load_results, render_results_markdown, write_results
 from .grabnet import GrabNetRefiner
 from .graph_gru import GraphGRU, complete_graph_edge_index, edge_messages
+from .gru_recompute import gru_sequence
 from .losses import ForecastLoss
 from .masking import UnimanualObservation, frozen_frame, mask_unimanual
 from .metrics import MetricAccumulator
@@ -29,6 +30,7 @@ __all__ = [
     "GraphGRU",
     "complete_graph_edge_index",
     "edge_messages",
+    "gru_sequence",
     "BimanualForecaster",
     "ForecasterConfig",
     "ForecastOutput",

@@ -108,7 +108,7 @@ class ResBlock(nn.Module):
             return F.leaky_relu(skip + h, act, inplace=True)
         # only added to h: its backward needs the sign alone (one byte per value), and the sum can
         # take its place, so the block's peak holds one (R, Fout) tensor fewer
-        skip = leaky_relu_keeping_sign(_linear(self.skip, x), act)
+        skip = _leaky_relu_keeping_sign(_linear(self.skip, x), act)
         return F.leaky_relu(skip.add_(h), act, inplace=True)
 
 
@@ -129,7 +129,7 @@ class _LeakyReLUSign(torch.autograd.Function):
         return torch.where(positive, grad, grad * ctx.slope), None  # as PyTorch's leaky_relu_backward
 
 
-def leaky_relu_keeping_sign(x: torch.Tensor, slope: float) -> torch.Tensor:
+def _leaky_relu_keeping_sign(x: torch.Tensor, slope: float) -> torch.Tensor:
     """``F.leaky_relu(x, slope)``, in place, whose backward pass keeps one bool per value instead of
     the float output (PyTorch keeps the output, since it reads its sign). The gradient is bit for
     bit PyTorch's (``tests/test_grabnet.py``). For a result that is only consumed by additions,

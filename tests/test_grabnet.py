@@ -243,14 +243,14 @@ def test_folded_evaluation_follows_a_move_to_another_dtype():
 def test_leaky_relu_keeping_sign_is_pytorchs_with_a_bool_kept(rows, cols, slope, seed):
     """Outputs and gradients bit for bit those of F.leaky_relu (zeros included), and what it
     keeps for the backward pass is one bool per value."""
-    from omm_pem.grabnet import leaky_relu_keeping_sign
+    from omm_pem.grabnet import _leaky_relu_keeping_sign
 
     torch.manual_seed(seed)
     x = torch.randn(rows, cols).mul(3).round()  # some exact zeros
     a, b = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
     kept = []
     with torch.autograd.graph.saved_tensors_hooks(lambda t: kept.append(t) or t, lambda t: t):
-        out = leaky_relu_keeping_sign(a * 1.0, slope)
+        out = _leaky_relu_keeping_sign(a * 1.0, slope)
     ref = F.leaky_relu(b * 1.0, slope)
     assert torch.equal(out, ref)
     assert [(t.dtype, t.shape) for t in kept] == [(torch.bool, x.shape)]
