@@ -292,8 +292,10 @@ class GrabNetRefiner(nn.Module):
         if self._can_fold():
             weights = self._folded_weights()
             # the BPS products once per table, kept over a rollout; an inference tensor cannot be
-            # kept (no version counter), and its whole table at every step would cost more than its rows
-            if self.bps_norm is not None and bps_index is not None and not bps.is_inference():
+            # kept (no version counter), and its whole table at every step would cost more than its
+            # rows; a compiled graph keeps nothing between calls either
+            keep = not (torch.compiler.is_compiling() or bps is None or bps.is_inference())
+            if self.bps_norm is not None and bps_index is not None and keep:
                 products = self._bps_products(bps, weights)
                 out = self._folded_forward(torch.cat(parts, dim=-1), weights, products, bps_index)
             else:
@@ -373,7 +375,11 @@ class GrabNetRefiner(nn.Module):
     def _folded_weights(self) -> tuple[torch.Tensor, ...]:
         """The folded, transposed weights; rebuilt whenever a tensor they are made from changes in
         place (an optimiser step, ``load_state_dict``, training-mode statistics) or is replaced
-        (``.to``, an assigned parameter)."""
+        (``.to``, an assigned parameter). Inside a compiled graph they are computed, not kept (with
+        TorchInductor's freezing, at compile time)."""
+        if torch.compiler.is_compiling():
+            weights = (*self._fold_block(self.block1), *self._fold_block(self.block2))
+            return tuple(w.contiguous() for w in weights)
         sources = self._fold_sources()
         versions = None if any(t.is_inference() for t in sources) else tuple(t._version for t in sources)
         cached = self._folded  # (sources, versions, weights); the sources held, so their ids stay theirs

@@ -180,8 +180,8 @@ class GraphGRU(nn.Module):
             h = self.initial_state(m[:, 0])
         seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
         h0 = h.reshape(1, B * E, -1)
-        if self.pack_nodes:  # the real nodes' sequences only, scattered back into zeros
-            rows = self.real_rows(node_mask)  # (R,)
+        if self.pack_nodes and not torch.compiler.is_compiling():  # the real nodes' sequences only
+            rows = self.real_rows(node_mask)  # (R,), a data-dependent size: not in a compiled graph
             out_r, last_r = self._sequence(seq.index_select(0, rows), h0.index_select(1, rows))
             out = out_r.new_zeros(B * E, T, self.hidden_channels).index_copy(0, rows, out_r)
             last = last_r.new_zeros(1, B * E, self.hidden_channels).index_copy(1, rows, last_r)

@@ -294,7 +294,8 @@ class PoseEnsembleModule(nn.Module):
         n_idx = torch.arange(N, device=sides.device).view(1, 1, N).expand(B, S, N).reshape(-1)
         s_val = sides.unsqueeze(2).expand(B, S, N).reshape(-1)
         out = context.new_zeros(B * S * N, self.refiner.out_features)
-        if self.pack_objects:
+        pack = self.pack_objects and not torch.compiler.is_compiling()  # nonzero: a data-dependent size
+        if pack:
             keep = rows.nonzero().squeeze(1)  # real objects only
             b_idx, n_idx, s_val = b_idx[keep], n_idx[keep], s_val[keep]
             weight = None
@@ -310,7 +311,7 @@ class PoseEnsembleModule(nn.Module):
         refined = self.refiner(
             context[b_idx], objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index
         )
-        if self.pack_objects:
+        if pack:
             out = out.index_copy(0, keep, refined)
         else:
             out = torch.where(rows[:, None], refined, 0.0)

@@ -199,27 +199,96 @@ class BimanualForecaster(nn.Module):
                 alpha_override=_rows(motion), contact_override=_rows(contact),
             )  # fmt: skip
             return _stage_output(out, B, T2, sides)
-        _, h = self.fc_gru.encode(self.fc_encoder(human, fingers, objects, labels), node_mask)
-        rows = self.fc_gru.real_rows(node_mask) if self.fc_gru.pack_nodes else None  # once, not per step
-        prev_h, prev_f, prev_x = human[:, -1], None if fingers is None else fingers[:, -1], objects[:, -1]
+        h = self.encode_past(human, fingers, objects, labels, node_mask)
+        # the real nodes once, not per step (a compiled graph keeps static shapes and runs every slot)
+        pack = self.fc_gru.pack_nodes and not torch.compiler.is_compiling()
+        rows = self.fc_gru.real_rows(node_mask) if pack else None
+        previous = (human[:, -1], None if fingers is None else fingers[:, -1], objects[:, -1])
         steps: list[HeadOutput] = []
         for k in range(T2):
-            out = self.fc_heads(
-                h, labels, entity_labels, mask, sides, prev_x, previous_pose=prev_h,
-                previous_fingers=prev_f, refiner_objects=fut_x[:, k] if teacher_forcing or self.training else None,
-                bps=batch.bps, alpha_override=None if motion is None else motion[:, k],
+            last = k + 1 == T2
+            out, h_next = self.rollout_step(
+                h, previous, labels, entity_labels, mask, node_mask, rows, sides, batch.bps,
+                alpha_override=None if motion is None else motion[:, k],
                 contact_override=None if contact is None else contact[:, k],
+                refiner_objects=fut_x[:, k] if teacher_forcing or self.training else None,
+                advance=not (teacher_forcing or last),
             )  # fmt: skip
             steps.append(out)
             if teacher_forcing:
-                prev_h, prev_f, prev_x = fut_h[:, k], None if fut_f is None else fut_f[:, k], fut_x[:, k]
+                previous = (fut_h[:, k], None if fut_f is None else fut_f[:, k], fut_x[:, k])
+                if not last:
+                    h = self.advance(h, previous, labels, node_mask, rows)
             else:
-                prev_h, prev_f, prev_x = out.human, out.fingers, out.objects
-            if k + 1 < T2:
-                step_f = None if prev_f is None else prev_f[:, None]
-                v = self.fc_encoder(prev_h[:, None], step_f, prev_x[:, None], labels)
-                h = self.fc_gru.step(v[:, 0], node_mask, h, rows)
+                previous, h = (out.human, out.fingers, out.objects), h_next
         return _stage_output(steps, B, T2, sides)
+
+    def encode_past(
+        self,
+        human: torch.Tensor,
+        fingers: torch.Tensor | None,
+        objects: torch.Tensor,
+        labels: torch.Tensor,
+        node_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """F_dec over the bimanual past (B, T1, ...): its last state (B, N+1, H), where the rollout starts."""
+        return self.fc_gru.encode(self.fc_encoder(human, fingers, objects, labels), node_mask)[1]
+
+    def rollout_step(
+        self,
+        h: torch.Tensor,
+        previous: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor],
+        labels: torch.Tensor,
+        entity_labels: torch.Tensor,
+        mask: torch.Tensor,
+        node_mask: torch.Tensor,
+        rows: torch.Tensor | None,
+        sides: torch.Tensor,
+        bps: torch.Tensor | None,
+        alpha_override: torch.Tensor | None = None,
+        contact_override: torch.Tensor | None = None,
+        refiner_objects: torch.Tensor | None = None,
+        advance: bool = True,
+    ) -> tuple[HeadOutput, torch.Tensor]:
+        """One step of the forecast rollout (eqs. 9–17): decode a frame from F_dec's state and the
+        previous frame, then, with ``advance``, feed the decoded frame back (eq. 9).
+
+        Args:
+            h (Tensor): F_dec's state, (B, N+1, H).
+            previous (tuple): ŷ^{t-1} (B, J, D), its fingers (B, 2, F) or None, x̂^{t-1} (B, N, K, D).
+            labels, entity_labels, mask, node_mask: as :meth:`forecast` builds them.
+            rows (Tensor | None): ``GraphGRU.real_rows(node_mask)``, or None to run every slot.
+            sides (Tensor): (B, 2) long, the sides the PEM refines in order.
+            bps (Tensor | None): (B, N, P).
+            alpha_override, contact_override, refiner_objects: as for the stage heads.
+            advance (bool): also compute the next state; False returns ``h`` itself.
+
+        Returns:
+            tuple[HeadOutput, Tensor]: the decoded frame and the next state (B, N+1, H).
+        """
+        prev_h, prev_f, prev_x = previous
+        out = self.fc_heads(
+            h, labels, entity_labels, mask, sides, prev_x, previous_pose=prev_h, previous_fingers=prev_f,
+            refiner_objects=refiner_objects, bps=bps, alpha_override=alpha_override,
+            contact_override=contact_override,
+        )  # fmt: skip
+        if advance:
+            h = self.advance(h, (out.human, out.fingers, out.objects), labels, node_mask, rows)
+        return out, h
+
+    def advance(
+        self,
+        h: torch.Tensor,
+        frame: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor],
+        labels: torch.Tensor,
+        node_mask: torch.Tensor,
+        rows: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """F_dec's next state (B, N+1, H) from one frame: pose (B, J, D), fingers (B, 2, F) or
+        None, objects (B, N, K, D)."""
+        pose, fingers, objects = frame
+        v = self.fc_encoder(pose[:, None], None if fingers is None else fingers[:, None], objects[:, None], labels)
+        return self.fc_gru.step(v[:, 0], node_mask, h, rows)
 
     def num_parameters(self) -> int:
         """Trainable parameter count."""
