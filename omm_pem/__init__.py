@@ -11,7 +11,7 @@ from .gru_recompute import gru_sequence
 from .losses import ForecastLoss
 from .masking import UnimanualObservation, frozen_frame, mask_unimanual
 from .metrics import MetricAccumulator
-from .model import BimanualForecaster, ForecasterConfig, ForecastOutput, StageOutput
+from .model import BimanualForecaster, CompiledForecaster, ForecasterConfig, ForecastOutput, StageOutput
 from .model.registry import build_model
 from .omm import ObjectMotionModule, OMMOutput, omm_gate
 from .pem import ContactClassifier, PEMOutput, PoseEnsembleModule
@@ -32,6 +32,7 @@ __all__ = [
     "edge_messages",
     "gru_sequence",
     "BimanualForecaster",
+    "CompiledForecaster",
     "ForecasterConfig",
     "ForecastOutput",
     "StageOutput",

@@ -1,7 +1,8 @@
 """The reference two-stage forecaster: reconstruction, then forecasting."""
 
+from .compiled import CompiledForecaster
 from .config import ForecasterConfig
 from .forecaster import BimanualForecaster
 from .output import ForecastOutput, StageOutput
 
-__all__ = ["BimanualForecaster", "ForecasterConfig", "ForecastOutput", "StageOutput"]
+__all__ = ["BimanualForecaster", "CompiledForecaster", "ForecasterConfig", "ForecastOutput", "StageOutput"]

@@ -1,0 +1,125 @@
+r"""``CompiledForecaster``: a trained :class:`BimanualForecaster` compiled for low-latency inference.
+
+A forecast at batch 1 is a chain of small steps: each of the T2 rollout steps runs the stage heads
+(OMM, Ψ, the contact classifier, Φ for the selected object) and one graph-GRU step on at most
+N + 1 rows. In eager PyTorch such a step is hundreds of separate operators, and its matrix products
+(a handful of rows against a 256 × 768 weight) are dominated by per-call overhead and by the BLAS
+library packing the weights at every call.
+
+This wrapper compiles the two pieces that matter with TorchInductor (``torch.compile``): the
+reconstruction stage (one graph) and one rollout step (one graph, called T2 times). With the
+default ``mode="max-autotune-no-cudagraphs"`` and ``freeze=True``, Inductor treats the weights as
+constants: it folds Φ's BatchNorms into its products at compile time, fuses the element-wise work
+of a step into a few kernels, and on a CPU may pick its own small-matrix kernels over prepacked
+weights where it measures them faster.
+
+**What stays the same.** The forward pass is :meth:`BimanualForecaster.forward` itself, run on
+a private copy of the model whose ``reconstruct`` and ``rollout_step`` are the compiled graphs; the
+outputs have the same fields and shapes and equal the eager ones to float32 rounding (fused
+kernels may sum in another order; tested). The OMM's guarantee is untouched: its hard gate is a
+selection, so an object whose α rounds to 0 keeps its pose bit for bit over the rollout (tested).
+
+**What to know.**
+
+- The weights are those of the model when the wrapper was made (it keeps a copy); after training
+  further or loading other weights, make a new one.
+- Each new input shape (batch size, object slots, window lengths) compiles once, on its first call;
+  with autotuning that takes minutes at KIT MoCap sizes. Inductor keeps its results in its on-disk
+  cache, so a later process compiles faster. On a CPU Inductor needs a C++ compiler (``g++`` or
+  ``clang++``).
+- Evaluation only: no gradients, BatchNorm running statistics, argmax contact selection.
+
+Example (compiling takes minutes at full size; ``tests/test_compiled.py`` runs a tiny model)::
+
+    model, config, _ = load_checkpoint("runs/ours")
+    fast = CompiledForecaster(model)
+    out = fast(batch)  # the first call of each input shape compiles
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+
+import torch
+
+from ..data.batch import Batch
+from .forecaster import PAST_CHOICES, BimanualForecaster
+from .output import ForecastOutput
+
+__all__ = ["CompiledForecaster", "COMPILE_MODES"]
+
+#: ``torch.compile`` modes this wrapper accepts (CUDA graphs are left out: the rollout feeds each
+#: step's outputs to the next, and the model may run on a CPU).
+COMPILE_MODES = ("default", "max-autotune-no-cudagraphs")
+
+
+class CompiledForecaster:
+    """A trained :class:`BimanualForecaster`, compiled for inference.
+
+    Args:
+        model (BimanualForecaster): the trained model; it is copied, not changed.
+        mode (str): the ``torch.compile`` mode, one of :data:`COMPILE_MODES`. The default
+            ``"max-autotune-no-cudagraphs"`` measures candidate kernels while compiling (slower to
+            compile, faster to run); ``"default"`` compiles in a fraction of the time.
+        freeze (bool): let Inductor treat the weights as constants (``torch._inductor.config.freezing``).
+            Default True.
+
+    Call it like the model in evaluation mode: ``fast(batch, past=..., ground_truth_labels=...)``
+    returns a :class:`ForecastOutput`.
+
+    Attributes:
+        model (BimanualForecaster): the private copy whose ``reconstruct``, ``encode_past`` and
+            ``rollout_step`` are the compiled graphs; read it, do not train or change it.
+    """
+
+    def __init__(
+        self,
+        model: BimanualForecaster,
+        mode: str = "max-autotune-no-cudagraphs",
+        freeze: bool = True,
+    ) -> None:
+        if not isinstance(model, BimanualForecaster):
+            raise TypeError(f"model: expected a BimanualForecaster, got {type(model).__name__}")
+        if mode not in COMPILE_MODES:
+            raise ValueError(f"mode: expected one of {COMPILE_MODES}, got {mode!r}")
+        self.mode, self.freeze = mode, bool(freeze)
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        # Instance attributes shadow the methods that forward() calls: the copy runs its own forward
+        # pass with the compiled graphs in their place.
+        if not model.config.bimanual_input:
+            self.model.reconstruct = torch.compile(self.model.reconstruct, mode=mode, dynamic=False)
+        for name in ("encode_past", "rollout_step"):
+            setattr(self.model, name, torch.compile(getattr(self.model, name), mode=mode, dynamic=False))
+
+    @property
+    def config(self):
+        """The model's :class:`ForecasterConfig`."""
+        return self.model.config
+
+    def __call__(
+        self, batch: Batch, *, past: str = "reconstruction", ground_truth_labels: bool = False
+    ) -> ForecastOutput:
+        """Reconstruct and forecast, as ``model.eval()(batch, ...)`` does."""
+        if not isinstance(batch, Batch):
+            raise TypeError(f"batch: expected a Batch, got {type(batch).__name__}")
+        if past not in PAST_CHOICES:
+            raise ValueError(f"past: expected one of {PAST_CHOICES}, got {past!r}")
+        device = next(self.model.parameters()).device
+        if batch.human.device != device:
+            raise ValueError(f"batch: on {batch.human.device}, but the compiled model is on {device}")
+        with self._settings(), torch.no_grad():
+            try:
+                return self.model(batch, past=past, ground_truth_labels=ground_truth_labels)
+            except torch._dynamo.exc.BackendCompilerFailed as error:
+                raise RuntimeError(
+                    f"CompiledForecaster: TorchInductor could not compile the model ({error}); on a CPU "
+                    "it needs a C++ compiler (g++ or clang++) on the PATH"
+                ) from error
+
+    def _settings(self) -> contextlib.ExitStack:
+        """Compiler settings, active whenever a call may compile (the first call of each shape)."""
+        stack = contextlib.ExitStack()
+        stack.enter_context(torch._dynamo.config.patch(allow_rnn=True))  # F_enc's and F_dec's nn.GRU
+        stack.enter_context(torch._inductor.config.patch(freezing=self.freeze))
+        return stack

@@ -1,0 +1,103 @@
+"""CompiledForecaster: the compiled forward pass equals the eager one, and stationary objects stay
+bit for bit still through it. One module-scoped compile of a tiny model (``mode="default"``, the
+fast-compiling mode) serves every test that runs it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from omm_pem import BimanualForecaster, CompiledForecaster, ForecasterConfig
+from omm_pem.data.random_batch import random_batch
+
+TINY = dict(num_objects=4, bps_size=8, observed=3, future=4, node_dim=16, hidden=16, head_hidden=16,
+            refiner_hidden=16, refiner_width=16)
+
+
+def _batch(cfg: ForecasterConfig, B: int = 2, seed: int = 0):
+    return random_batch(B, num_objects=cfg.num_objects, bps_size=cfg.bps_size, observed=cfg.observed,
+                        future=cfg.future, fingers=cfg.fingers, min_objects=2, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def models():
+    torch.manual_seed(0)
+    cfg = ForecasterConfig(**TINY)
+    model = BimanualForecaster(cfg).eval()
+    return model, CompiledForecaster(model, mode="default")
+
+
+def _close(a: torch.Tensor | None, b: torch.Tensor | None) -> bool:
+    return (a is None and b is None) or torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("past", ["reconstruction", "ground_truth"])
+def test_compiled_forward_equals_eager(models, past):
+    model, fast = models
+    batch = _batch(model.config)
+    with torch.no_grad():
+        want = model(batch, past=past)
+    got = fast(batch, past=past)
+    for stage in ("reconstruction", "forecast"):
+        w, g = getattr(want, stage), getattr(got, stage)
+        for field in ("human", "objects", "fingers", "alpha", "beta", "contact_logits"):
+            assert _close(getattr(w, field), getattr(g, field)), f"{stage}.{field}"
+        assert torch.equal(w.alpha, g.alpha) and torch.equal(w.beta, g.beta)  # the same decisions
+
+
+def test_new_data_of_the_same_shape_reuses_the_graphs_and_stays_equal(models):
+    model, fast = models
+    for seed in (1, 2):
+        batch = _batch(model.config, seed=seed)
+        with torch.no_grad():
+            want = model(batch).forecast
+        got = fast(batch).forecast
+        assert _close(want.objects, got.objects) and _close(want.human, got.human)
+
+
+def test_gated_objects_are_bitwise_still_through_the_compiled_rollout(models):
+    """Where the hard α is 0 the object keeps its previous pose exactly, at every forecast step."""
+    model, fast = models
+    batch = _batch(model.config, seed=3)
+    out = fast(batch)
+    objects = torch.cat([out.reconstruction.objects[:, -1:], out.forecast.objects], dim=1)  # (B, 1 + T2, N, K, D)
+    alpha, real = out.forecast.alpha, batch.object_mask[:, None].expand_as(out.forecast.alpha)
+    shut = (alpha == 0) & real
+    assert shut.any() and (alpha[real] == 1).any(), "the test needs both gate decisions"
+    assert torch.equal(objects[:, 1:][shut], objects[:, :-1][shut])
+
+
+def test_the_wrapper_keeps_the_weights_it_was_made_with(models):
+    model, fast = models
+    batch = _batch(model.config, seed=5)
+    before = fast(batch).forecast.human
+    changed = BimanualForecaster(model.config).eval()
+    changed.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        model_copy_weight = fast.model.fc_heads.pem.decoder[0].weight.clone()
+        for p in changed.parameters():
+            p.add_(1.0)
+    assert torch.equal(fast(batch).forecast.human, before)
+    assert torch.equal(fast.model.fc_heads.pem.decoder[0].weight, model_copy_weight)
+
+
+def test_bad_arguments_are_named():
+    cfg = ForecasterConfig(**TINY)
+    model = BimanualForecaster(cfg)
+    with pytest.raises(TypeError, match="model: expected a BimanualForecaster, got Linear"):
+        CompiledForecaster(torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="mode: expected one of .*'reduce-overhead'"):
+        CompiledForecaster(model, mode="reduce-overhead")
+    fast = CompiledForecaster(model, mode="default")
+    batch = _batch(cfg)
+    with pytest.raises(TypeError, match="batch: expected a Batch, got dict"):
+        fast({"human": batch.human})
+    with pytest.raises(ValueError, match="past: expected one of"):
+        fast(batch, past="future")
+    with pytest.raises(ValueError, match="observed is 4 but the model was built for 3"):
+        fast(random_batch(2, num_objects=4, bps_size=8, observed=4, future=4))
+    meta = dataclasses.replace(batch, human=batch.human.to("meta"))
+    with pytest.raises(ValueError, match="batch: on meta, but the compiled model is on cpu"):
+        fast(meta)
