@@ -171,6 +171,42 @@ def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, 
             "flops_per_sample": counter.get_total_flops() / batch_size}
 
 
+def compiled_inference(batch_size: int, device: torch.device, repeats: int, warmup: int,
+                       mode: str = "max-autotune-no-cudagraphs", **config) -> dict[str, float]:
+    """:class:`~omm_pem.CompiledForecaster` against the eager model on the same new data, in this
+    run: the first call's time (it compiles), the median of later calls for both, and the largest
+    difference between their forecasts."""
+    from .model import CompiledForecaster
+
+    model, batch = _model_and_batch(batch_size, device, **config)
+    model.eval()
+    fast = CompiledForecaster(model, mode=mode)
+    start = time.perf_counter()
+    out = fast(batch)
+    _sync(device)
+    compile_s = time.perf_counter() - start
+    with torch.no_grad():
+        want = model(batch).forecast
+    diff = max((out.forecast.human - want.human).abs().max().item(),
+               (out.forecast.objects - want.objects).abs().max().item())
+    calls = 2 * (warmup + repeats)
+    batches = _new_data(batch, calls)
+    seconds: dict[str, list[float]] = {"compiled": [], "eager": []}
+    with torch.no_grad():
+        for i in range(calls):  # alternating, so that a change in the machine's load hits both
+            name = "compiled" if i % 2 == 0 else "eager"
+            run = fast if name == "compiled" else model
+            _sync(device)
+            t0 = time.perf_counter()
+            run(next(batches))
+            _sync(device)
+            if i >= 2 * warmup:
+                seconds[name].append(time.perf_counter() - t0)
+    compiled, eager = (statistics.median(seconds[k]) for k in ("compiled", "eager"))
+    return {"seconds": compiled, "eager_seconds": eager, "compile_s": compile_s, "max_abs_diff": diff,
+            "mode": mode}
+
+
 def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dict[str, dict[str, float]]:
     """Each fast path against the plain path it replaces, on the same inputs, in this run."""
     from .grabnet import GrabNetRefiner
@@ -349,10 +385,12 @@ def data_path(quick: bool) -> dict[str, float]:
 
 def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None = None,
                   repeats: int | None = None, data: bool = True,
-                  model: dict[str, Any] | None = None) -> dict[str, Any]:
+                  model: dict[str, Any] | None = None, compiled: bool | None = None) -> dict[str, Any]:
     """Run every measurement; return a flat dict with stable keys (see the module docstring).
 
     Args:
+        compiled (bool | None): also measure :class:`~omm_pem.CompiledForecaster` at batch 1
+            (compiling takes minutes); None: unless ``quick``.
         model (dict | None): :class:`~omm_pem.model.ForecasterConfig` fields that replace the
             defaults (the paper's model at KIT MoCap sizes), e.g. a preset's widths.
     """
@@ -381,6 +419,12 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     b128 = inference(128, dev, repeats, warmup, **model)
     result.update(infer_b1_ms=b1["seconds"] * 1e3, infer_b128_samples_per_s=b128["samples_per_s"],
                   infer_flops_per_sample=b128["flops_per_sample"])
+    result["infer_b1_compiled_ms"] = None
+    if compiled if compiled is not None else not quick:
+        fast = compiled_inference(1, dev, repeats * 3, warmup, **model)
+        result.update(infer_b1_compiled_ms=fast["seconds"] * 1e3,
+                      infer_b1_compiled_eager_ms=fast["eager_seconds"] * 1e3, infer_b1_compile_s=fast["compile_s"],
+                      infer_b1_compiled_max_abs_diff=fast["max_abs_diff"], infer_b1_compiled_mode=fast["mode"])
     for bs in ((128,) if quick else (32, 128)):
         step = train_step(bs, dev, repeats, warmup, **model)
         for key in ("forward", "backward", "optimizer", "step"):
@@ -429,6 +473,15 @@ def format_report(result: dict[str, Any]) -> str:
     lines.append(f"inference: batch 1 {result['infer_b1_ms']:.2f} ms; batch 128 "
                  f"{result['infer_b128_samples_per_s']:.0f} samples/s "
                  f"({result['infer_flops_per_sample'] / 1e6:.1f} MFLOP/sample)")
+    if result.get("infer_b1_compiled_ms") is not None:
+        lines.append(f"compiled inference ({result['infer_b1_compiled_mode']}): batch 1 "
+                     f"{result['infer_b1_compiled_ms']:.2f} ms vs {result['infer_b1_compiled_eager_ms']:.2f} ms "
+                     "eager in "
+                     f"alternation ({result['infer_b1_compiled_eager_ms'] / result['infer_b1_compiled_ms']:.2f}x); "
+                     f"first call (compiling) {result['infer_b1_compile_s']:.0f} s; largest difference "
+                     f"{result['infer_b1_compiled_max_abs_diff']:.1e}")
+    else:
+        lines.append("compiled inference: not measured (--quick or --no-compile)")
     for bs in (32, 128):
         if f"train_b{bs}_step_ms" in result:
             lines.append(
@@ -470,6 +523,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats per measurement (median reported)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-path measurements")
+    parser.add_argument("--no-compile", action="store_true",
+                        help="skip the compiled batch-1 inference (CompiledForecaster; compiling takes minutes)")
     parser.add_argument("--json", metavar="FILE", default=None, help="also write the results as JSON to FILE")
 
 
@@ -488,7 +543,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         chosen = asdict(config.model) | architecture(config.to_dict())["model"]
         defaults = asdict(ForecasterConfig())
         model = {k: v for k, v in chosen.items() if v != defaults[k]}
-    result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data, model=model)
+    result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data, model=model,
+                           compiled=False if args.no_compile else None)
     print(format_report(result))
     if args.json:
         path = Path(args.json)

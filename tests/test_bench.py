@@ -46,6 +46,8 @@ def test_every_stable_key_is_reported(result):
     assert variant["recompute_gru"] is True and variant["train_b128_peak_mb"] > 0
     assert "recompute_gru=True" in bench.format_report(result)
     assert "matmul rate" in bench.format_report(result)
+    assert result["infer_b1_compiled_ms"] is None  # --quick does not compile (it takes minutes)
+    assert "compiled inference: not measured" in bench.format_report(result)
 
 
 def test_matmul_rate_counts_two_n_cubed():
@@ -57,8 +59,8 @@ def test_matmul_rate_counts_two_n_cubed():
 def test_cli_writes_json_with_the_chosen_model(tmp_path, monkeypatch, capsys):
     seen = {}
 
-    def fake(quick, device, threads, repeats, data, model):
-        seen.update(quick=quick, data=data, model=model)
+    def fake(quick, device, threads, repeats, data, model, compiled):
+        seen.update(quick=quick, data=data, model=model, compiled=compiled)
         return {"fake": 1.0}
 
     monkeypatch.setattr(bench, "run_benchmark", fake)
@@ -66,12 +68,13 @@ def test_cli_writes_json_with_the_chosen_model(tmp_path, monkeypatch, capsys):
     out = tmp_path / "sub" / "bench.json"
     code = main(["bench", "--quick", "--no-data", "--set", "model.hidden=32", "--json", str(out)])
     assert code == 0
-    assert seen == {"quick": True, "data": False, "model": {"hidden": 32}}
+    assert seen == {"quick": True, "data": False, "model": {"hidden": 32}, "compiled": None}
     assert json.loads(out.read_text()) == {"fake": 1.0}
     assert not [p for p in out.parent.iterdir() if p.name.endswith(".tmp")]
     assert main(["bench", "--quick", "--preset", "quick"]) == 0  # a preset alone chooses the model too
     assert seen["model"]["hidden"] == 128 and seen["model"]["bps_size"] == 256
     assert main(["bench"]) == 0 and seen["model"] == {}  # the defaults: the paper's model
+    assert main(["bench", "--no-compile"]) == 0 and seen["compiled"] is False
 
 
 def test_benchmarks_page_renders_every_section(result, tmp_path):
@@ -89,7 +92,12 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
         assert section in text
     rows = page.targets(result)
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
-    assert f"{result['infer_b1_ms']:.1f} ms" in text
+    assert f"{result['infer_b1_ms']:.1f} ms" in text and "compiled" not in rows[0][1]  # --quick: not compiled
+    compiled = {**result, "infer_b1_compiled_ms": 2.0, "infer_b1_compiled_eager_ms": 6.0, "infer_b1_compile_s": 90.0,
+                "infer_b1_compiled_max_abs_diff": 1e-6, "infer_b1_compiled_mode": "default"}
+    assert page.targets(compiled)[0][1:] == (f"{result['infer_b1_ms']:.1f} ms eager, 2.0 ms compiled",
+                                             "authors: 40 ms", True)
+    assert "(3.00x)" in page.render_page(compiled) and "(3.00x)" in bench.format_report(compiled)
 
 
 def test_flop_counter_counts_in_place_products_as_their_out_of_place_form():
@@ -117,3 +125,28 @@ def test_inference_is_measured_on_new_data_each_call():
         model(batch)
     measured = bench.inference(2, torch.device("cpu"), repeats=2, warmup=1, **TINY)
     assert measured["flops_per_sample"] == first.get_total_flops() / 2
+
+
+def test_compiled_inference_times_both_paths_in_alternation_on_new_data(monkeypatch):
+    """The bookkeeping of the compiled measurement, with the eager model standing in for the
+    compiled one (compiling itself is tested in test_compiled.py)."""
+    import torch
+
+    from omm_pem import model as model_package
+
+    calls = []
+
+    class Standin:
+        def __init__(self, model, mode):
+            self.model, self.mode = model, mode
+
+        def __call__(self, batch):
+            calls.append(batch.bps.data_ptr())
+            with torch.no_grad():
+                return self.model(batch)
+
+    monkeypatch.setattr(model_package, "CompiledForecaster", Standin)
+    measured = bench.compiled_inference(1, torch.device("cpu"), repeats=3, warmup=1, mode="default", **TINY)
+    assert measured["mode"] == "default" and measured["max_abs_diff"] == 0.0  # the same eager model
+    assert measured["seconds"] > 0 and measured["eager_seconds"] > 0 and measured["compile_s"] > 0
+    assert len(calls) == 1 + 4 and len(set(calls[1:])) == 4  # the first call, then new data each time

@@ -44,9 +44,11 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     rate = b["matmul_flops_per_s"]
     plain, authors = b["plain_heads_train_b128_samples_per_s"], AUTHORS["train_b128_samples_per_s"]
     mmm, tree = b["mmm_parse_mb_per_s"], b["elementtree_parse_mb_per_s"]
+    b1, compiled = b["infer_b1_ms"], b.get("infer_b1_compiled_ms")
+    b1_text = f"{b1:.1f} ms" if compiled is None else f"{b1:.1f} ms eager, {compiled:.1f} ms compiled"
     return [
-        ("inference, batch 1, reconstruction + 20-step forecast: at most 10 ms", f"{b['infer_b1_ms']:.1f} ms",
-         f"authors: {AUTHORS['infer_b1_ms']:.0f} ms", b["infer_b1_ms"] <= 10.0),
+        ("inference, batch 1, reconstruction + 20-step forecast: at most 10 ms (the faster shipped path)",
+         b1_text, f"authors: {AUTHORS['infer_b1_ms']:.0f} ms", min(b1, compiled or b1) <= 10.0),
         ("training, batch 128: at least 50 % of the measured matmul rate in model FLOPs",
          f"{100 * b['train_b128_flop_fraction']:.1f} % of {rate / 1e9:.0f} GFLOP/s", "authors: about 25 %",
          b["train_b128_flop_fraction"] >= 0.5),
@@ -118,7 +120,16 @@ def render_page(b: dict, notes: str | None = None) -> str:
               f"| 1 | {b['infer_b1_ms']:.1f} ms | {1e3 / b['infer_b1_ms']:.1f} | |",
               f"| 128 | {128 / b['infer_b128_samples_per_s'] * 1e3:.0f} ms | {b['infer_b128_samples_per_s']:.0f} | "
               f"{b['infer_flops_per_sample'] / 1e6:.0f} |",
+              *([f"| 1, compiled (`CompiledForecaster`, `{b['infer_b1_compiled_mode']}`) | "
+                 f"{b['infer_b1_compiled_ms']:.1f} ms | {1e3 / b['infer_b1_compiled_ms']:.1f} | |"]
+                if b.get("infer_b1_compiled_ms") is not None else []),
               "", "Full reconstruction (10 observed frames) and 20-step autoregressive forecast, evaluation mode.",
+              *(["", f"The compiled model was timed in alternation with the eager one on the same new data: "
+                 f"{b['infer_b1_compiled_ms']:.2f} against {b['infer_b1_compiled_eager_ms']:.2f} ms "
+                 f"({b['infer_b1_compiled_eager_ms'] / b['infer_b1_compiled_ms']:.2f}x). Its first call, which "
+                 f"compiles, took {b['infer_b1_compile_s']:.0f} s; its forecasts differed from the eager ones by "
+                 f"at most {b['infer_b1_compiled_max_abs_diff']:.1e} (float32 rounding of fused kernels)."]
+                if b.get("infer_b1_compiled_ms") is not None else []),
               "", "## Fast paths against the plain paths they replace", "",
               "Measured in the same run on the same inputs; each fast path is a switch and is tested for equality "
               "with its plain path.", "", "| fast path | fast (ms) | plain (ms) | plain / fast |",
