@@ -5,6 +5,8 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - a training step at batch 32 and 128, forward, backward and optimiser step separately, for the
   full model and for the plain-heads ablation (the equal-work comparison with the authors' release);
 - inference: the full reconstruction + 20-step forecast at batch 1 (latency) and 128 (throughput);
+  at batch 1 also compiled (:class:`~omm_pem.CompiledForecaster`), timed in alternation with the
+  eager model, unless ``--quick`` or ``--no-compile`` (compiling takes minutes);
 - FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
