@@ -69,18 +69,32 @@ def test_gated_objects_are_bitwise_still_through_the_compiled_rollout(models):
     assert torch.equal(objects[:, 1:][shut], objects[:, :-1][shut])
 
 
+def test_the_bimanual_configuration_with_plain_heads_compiles_without_a_reconstruction_stage():
+    torch.manual_seed(2)
+    cfg = ForecasterConfig(**TINY, use_modules=False, bimanual_input=True)
+    model = BimanualForecaster(cfg).eval()
+    batch = _batch(cfg, seed=6)
+    with torch.no_grad():
+        want = model(batch)
+    got = CompiledForecaster(model, mode="default")(batch)
+    assert got.reconstruction is None and want.reconstruction is None
+    assert _close(want.forecast.human, got.forecast.human) and _close(want.forecast.objects, got.forecast.objects)
+
+
 def test_the_wrapper_keeps_the_weights_it_was_made_with(models):
+    """Training the original model further does not reach the compiled copy."""
     model, fast = models
     batch = _batch(model.config, seed=5)
     before = fast(batch).forecast.human
-    changed = BimanualForecaster(model.config).eval()
-    changed.load_state_dict(model.state_dict())
-    with torch.no_grad():
-        model_copy_weight = fast.model.fc_heads.pem.decoder[0].weight.clone()
-        for p in changed.parameters():
-            p.add_(1.0)
-    assert torch.equal(fast(batch).forecast.human, before)
-    assert torch.equal(fast.model.fc_heads.pem.decoder[0].weight, model_copy_weight)
+    saved = {k: v.clone() for k, v in model.state_dict().items()}
+    try:
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(1.0)
+            assert not torch.allclose(model(batch).forecast.human, before)  # the original did change
+        assert torch.equal(fast(batch).forecast.human, before)
+    finally:
+        model.load_state_dict(saved)
 
 
 def test_bad_arguments_are_named():
