@@ -6,8 +6,9 @@ N + 1 rows. In eager PyTorch such a step is hundreds of separate operators, and 
 (a handful of rows against a 256 × 768 weight) are dominated by per-call overhead and by the BLAS
 library packing the weights at every call.
 
-This wrapper compiles the two pieces that matter with TorchInductor (``torch.compile``): the
-reconstruction stage (one graph) and one rollout step (one graph, called T2 times). With the
+This wrapper compiles three pieces with TorchInductor (``torch.compile``), each into one graph:
+the reconstruction stage, the encoding of the bimanual past, and one rollout step (called T2
+times). With the
 default ``mode="max-autotune-no-cudagraphs"`` and ``freeze=True``, Inductor treats the weights as
 constants: it folds Φ's BatchNorms into its products at compile time, fuses the element-wise work
 of a step into a few kernels, and on a CPU may pick its own small-matrix kernels over prepacked
