@@ -378,19 +378,21 @@ class GrabNetRefiner(nn.Module):
         (``.to``, an assigned parameter). Inside a compiled graph they are computed, not kept (with
         TorchInductor's freezing, at compile time)."""
         if torch.compiler.is_compiling():
-            weights = (*self._fold_block(self.block1), *self._fold_block(self.block2))
-            return tuple(w.contiguous() for w in weights)
+            return self._fold()
         sources = self._fold_sources()
         versions = None if any(t.is_inference() for t in sources) else tuple(t._version for t in sources)
         cached = self._folded  # (sources, versions, weights); the sources held, so their ids stay theirs
         if (versions is None or cached is None or cached[1] != versions
                 or any(a is not b for a, b in zip(cached[0], sources, strict=True))):
             with torch.no_grad():
-                weights = (*self._fold_block(self.block1), *self._fold_block(self.block2))
-            cached = (sources, versions, tuple(w.contiguous() for w in weights))
+                cached = (sources, versions, self._fold())
             # tensors made under torch.inference_mode carry no version counter: no cache for them
             self._folded = None if versions is None else cached
         return cached[2]
+
+    def _fold(self) -> tuple[torch.Tensor, ...]:
+        """Both blocks' folded weights, contiguous (see :meth:`_fold_block`)."""
+        return tuple(w.contiguous() for w in (*self._fold_block(self.block1), *self._fold_block(self.block2)))
 
     def _fold_sources(self) -> tuple[torch.Tensor, ...]:
         """Every tensor the folded weights are made from."""

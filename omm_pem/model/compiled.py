@@ -8,16 +8,15 @@ library packing the weights at every call.
 
 This wrapper compiles three pieces with TorchInductor (``torch.compile``), each into one graph:
 the reconstruction stage, the encoding of the bimanual past, and one rollout step (called T2
-times). With the
-default ``mode="max-autotune-no-cudagraphs"`` and ``freeze=True``, Inductor treats the weights as
-constants: it folds Φ's BatchNorms into its products at compile time, fuses the element-wise work
-of a step into a few kernels, and on a CPU may pick its own small-matrix kernels over prepacked
-weights where it measures them faster.
+times). With the default ``mode="max-autotune-no-cudagraphs"`` and ``freeze=True``, Inductor
+treats the weights as constants: it folds Φ's BatchNorms into its products at compile time, fuses
+the element-wise work of a step into a few kernels, and on a CPU may pick its own small-matrix
+kernels over prepacked weights where it measures them faster.
 
 **What stays the same.** The forward pass is :meth:`BimanualForecaster.forward` itself, run on
-a private copy of the model whose ``reconstruct`` and ``rollout_step`` are the compiled graphs; the
-outputs have the same fields and shapes and equal the eager ones to float32 rounding (fused
-kernels may sum in another order; tested). The OMM's guarantee is untouched: its hard gate is a
+a private copy of the model whose ``reconstruct``, ``encode_past`` and ``rollout_step`` are the
+compiled graphs; the outputs have the same fields and shapes and equal the eager ones to float32
+rounding (fused kernels may sum in another order; tested). The OMM's guarantee is untouched: its hard gate is a
 selection, so an object whose α rounds to 0 keeps its pose bit for bit over the rollout (tested).
 
 **What to know.**
@@ -45,7 +44,7 @@ import copy
 import torch
 
 from ..data.batch import Batch
-from .forecaster import PAST_CHOICES, BimanualForecaster
+from .forecaster import BimanualForecaster
 from .output import ForecastOutput
 
 __all__ = ["CompiledForecaster", "COMPILE_MODES"]
@@ -104,9 +103,7 @@ class CompiledForecaster:
         """Reconstruct and forecast, as ``model.eval()(batch, ...)`` does."""
         if not isinstance(batch, Batch):
             raise TypeError(f"batch: expected a Batch, got {type(batch).__name__}")
-        if past not in PAST_CHOICES:
-            raise ValueError(f"past: expected one of {PAST_CHOICES}, got {past!r}")
-        device = next(self.model.parameters()).device
+        device = next(self.model.parameters()).device  # past and the sizes are checked by forward()
         if batch.human.device != device:
             raise ValueError(f"batch: on {batch.human.device}, but the compiled model is on {device}")
         with self._settings(), torch.no_grad():
