@@ -94,6 +94,7 @@ class StageModules(nn.Module):
                 fingers=c.fingers, bps_size=c.bps_size, refiner_hidden=c.refiner_hidden,
                 refiner_width=c.refiner_width, refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
                 decoder=False, displacement=displacement, tau=c.tau, pack_objects=c.pack_objects,
+                refiner_recompute=c.recompute_refiner,
             )  # fmt: skip
 
     def gate(self, features, labels, previous, mask, proposal, alpha_override=None):

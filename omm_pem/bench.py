@@ -11,7 +11,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
   ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
-  process, torch included; CUDA: ``torch.cuda.max_memory_allocated``);
+  process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
+  (:func:`live_peak_train_memory_mb`: what the tensors held, before the allocator's kept pages),
+  also with the memory-for-time switches ``recompute_gru`` and ``recompute_refiner``;
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping);
@@ -39,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 __all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "data_path", "data_path_fresh_process"]
 
@@ -110,6 +113,7 @@ def _loss_fn(model, device):
 
 def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int, **config) -> dict[str, float]:
     """Median forward, backward and optimiser times of one training step, and FLOPs per sample."""
+    from .grabnet import GrabNetRefiner
     from .graph_gru import GraphGRU
 
     model, batch = _model_and_batch(batch_size, device, **config)
@@ -133,15 +137,16 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
         if i >= warmup:
             for name, value in zip(parts, (t1 - t0, t2 - t1, t3 - t2), strict=True):
                 parts[name].append(value)
-    # Useful FLOPs: a GRU recomputed in the backward pass (``recompute_gru``) is counted once.
-    grus = [m for m in model.modules() if isinstance(m, GraphGRU)]
-    recompute = [m.recompute for m in grus]
-    for m in grus:
+    # Useful FLOPs: what is recomputed in the backward pass (``recompute_gru``, ``recompute_refiner``)
+    # is counted once.
+    lean = [m for m in model.modules() if isinstance(m, (GraphGRU, GrabNetRefiner))]
+    recompute = [m.recompute for m in lean]
+    for m in lean:
         m.recompute = False
     with flop_counter() as counter:
         loss = loss_fn(model(batch), batch)["total"]
         loss.backward()
-    for m, flag in zip(grus, recompute, strict=True):
+    for m, flag in zip(lean, recompute, strict=True):
         m.recompute = flag
     result = {name: statistics.median(values) for name, values in parts.items()}
     result["step"] = sum(result.values())
@@ -329,6 +334,80 @@ def _peak_train_memory_once(batch_size: int, device: torch.device, steps: int = 
     return [float(line) for line in out.stdout.strip().splitlines()[-steps:]]
 
 
+def live_peak_train_memory_mb(batch_size: int, device: torch.device, steps: int = 3, **config) -> float | None:
+    """The most memory the tensors of batch-128 training held at any moment over ``steps`` steps,
+    in a fresh process: on CUDA ``torch.cuda.max_memory_allocated``; on a CPU with glibc the bytes
+    malloc had handed out (``mallinfo2``), read after every ATen call, which is what the process
+    needs before its allocator's free-but-kept pages. The resident peak of
+    :func:`peak_train_memory_mb` adds those pages and torch's own code and data. None where it
+    cannot be read (another C library). A lower bound: memory a kernel allocates and frees within
+    one call is not seen."""
+    code = (
+        "import torch\n"
+        "from omm_pem.bench import _model_and_batch, _loss_fn, _MallocHighWater\n"
+        f"torch.set_num_threads({torch.get_num_threads()})\n"
+        f"device = torch.device({str(device)!r})\n"
+        f"model, batch = _model_and_batch({batch_size}, device, **{config!r})\n"
+        "loss_fn = _loss_fn(model, device)\n"
+        "opt = torch.optim.Adam(model.parameters(), lr=1e-4)\n"
+        "model.train()\n"
+        "watch = _MallocHighWater() if device.type == 'cpu' else None\n"
+        "if watch is not None and not watch.available: raise SystemExit(3)\n"
+        f"for _ in range({steps}):\n"
+        "    with watch if watch is not None else torch.enable_grad():\n"
+        "        opt.zero_grad(set_to_none=True)\n"
+        "        loss_fn(model(batch), batch)['total'].backward()\n"
+        "        opt.step()\n"
+        "print(torch.cuda.max_memory_allocated(device) / 2**20 if watch is None else watch.peak / 2**20)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if out.returncode == 3:
+        return None
+    if out.returncode:
+        raise RuntimeError(f"the live-memory measurement failed:\n{out.stderr}")
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+class _MallocHighWater(TorchDispatchMode):
+    """Within the block, the largest number of bytes glibc's malloc had handed out (in its heap and
+    in separate mappings), read after every ATen call; ``available`` is False without glibc."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.peak = 0
+        self._read = _mallinfo2()
+        self.available = self._read is not None
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        self.peak = max(self.peak, self._read())
+        return out
+
+
+def _mallinfo2() -> Callable[[], int] | None:
+    """A function returning malloc's bytes in use (glibc 2.33 or later), or None."""
+    import ctypes
+    import ctypes.util
+
+    class Info(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in
+                    ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+                     "fordblks", "keepcost")]
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallinfo2 = libc.mallinfo2
+    except (OSError, AttributeError):
+        return None
+    mallinfo2.restype = Info
+
+    def read() -> int:
+        info = mallinfo2()
+        return info.uordblks + info.hblkhd  # handed out from the heap + in their own mappings
+
+    return read
+
+
 def _peak_summary(runs: list[list[float]]) -> dict[str, Any]:
     """The median over processes of the peak over all steps, and of the first step's peak."""
     return {"train_b128_peak_mb": statistics.median(max(r) for r in runs),
@@ -444,13 +523,23 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     steps = 3 if quick else PEAK_STEPS
     result["train_b128_peak_steps"] = steps
     result.update(_peak_summary(peak_train_memory_mb(128, dev, runs=runs, steps=steps, **model)))
-    # The memory-for-time switch: the graph GRUs' gates recomputed in the backward pass.
-    other = {**model, "recompute_gru": not model.get("recompute_gru", False)}
-    step = train_step(128, dev, repeats, warmup, **other)
-    result["recompute_gru_variant"] = {
-        "recompute_gru": other["recompute_gru"], "train_b128_samples_per_s": step["samples_per_s"],
-        **_peak_summary(peak_train_memory_mb(128, dev, runs=runs, steps=steps, **other)),
+    result["train_b128_live_peak_mb"] = live_peak_train_memory_mb(128, dev, **model)
+    # The memory-for-time switches: the graph GRUs' gates, then also the refiner's activations,
+    # recomputed in the backward pass.
+    variants = {
+        "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
+        "recompute_variant": {"recompute_gru": True, "recompute_refiner": True},
     }
+    for key, switches in variants.items():
+        other = {**model, **switches}
+        step = train_step(128, dev, repeats, warmup, **other)
+        result[key] = {
+            **switches, "train_b128_samples_per_s": step["samples_per_s"],
+            "train_b128_flops_per_sample": step["flops_per_sample"],
+            "train_b128_flop_fraction": step["flops_per_sample"] * 128 / step["step"] / rate,
+            **_peak_summary(peak_train_memory_mb(128, dev, runs=runs, steps=steps, **other)),
+            "train_b128_live_peak_mb": live_peak_train_memory_mb(128, dev, **other),
+        }
     result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
     if data:
         result.update(data_path_fresh_process(quick))
@@ -459,8 +548,9 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     end_rate = matmul_rate(dev)
     if end_rate > rate:
         result["matmul_flops_per_s"] = end_rate
-        for key in [k for k in result if k.endswith("_flop_fraction")]:
-            result[key] *= rate / end_rate
+        for part in [result, *(result[k] for k in variants)]:
+            for key in [k for k in part if k.endswith("_flop_fraction")]:
+                part[key] *= rate / end_rate
     result["load_average_start"], result["load_average_end"] = list(load_start), list(os.getloadavg())
     result["wall_s"] = time.perf_counter() - started
     return result
@@ -500,12 +590,21 @@ def format_report(result: dict[str, Any]) -> str:
                  f"{result.get('train_b128_peak_steps', 1)} steps, {result['train_b128_first_step_peak_mb']:.0f} MB "
                  f"after the first (median of {len(runs)} processes: "
                  f"{', '.join(f'{max(r):.0f}' for r in runs)})")
-    variant = result.get("recompute_gru_variant")
-    if variant:
-        lines.append(f"with recompute_gru={variant['recompute_gru']}: train b128 "
-                     f"{variant['train_b128_samples_per_s']:.1f} samples/s, peak memory "
-                     f"{variant['train_b128_peak_mb']:.0f} MB ({variant['train_b128_first_step_peak_mb']:.0f} MB "
-                     "after the first step)")
+    if result.get("train_b128_live_peak_mb") is not None:
+        lines.append(f"live peak (held by tensors and torch, before the allocator's kept pages), train b128: "
+                     f"{result['train_b128_live_peak_mb']:.0f} MB")
+    for key in ("recompute_gru_variant", "recompute_variant"):
+        variant = result.get(key)
+        if not variant:
+            continue
+        switches = ", ".join(f"{k}={v}" for k, v in variant.items() if k.startswith("recompute_"))
+        live = variant.get("train_b128_live_peak_mb")
+        lines.append(f"with {switches}: train b128 {variant['train_b128_samples_per_s']:.1f} samples/s"
+                     + (f" ({100 * variant['train_b128_flop_fraction']:.1f}% of the matmul rate)"
+                        if "train_b128_flop_fraction" in variant else "")
+                     + f", peak memory {variant['train_b128_peak_mb']:.0f} MB "
+                     f"({variant['train_b128_first_step_peak_mb']:.0f} MB after the first step"
+                     + (f", live peak {live:.0f} MB)" if live is not None else ")"))
     for name, v in result["fast_paths"].items():
         lines.append(f"fast path {name}: {v['fast_s'] * 1e3:.1f} ms vs {v['plain_s'] * 1e3:.1f} ms plain "
                      f"({v['speedup']:.2f}x)")

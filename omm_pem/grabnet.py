@@ -23,11 +23,13 @@ refined arm by the same vector (``tests/test_grabnet.py``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torch.utils.checkpoint import checkpoint
 
 from ._checks import check_dims, check_long
 
@@ -53,7 +55,16 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
     (``tests/test_grabnet.py``).
     """
 
+    #: While True, training normalises with the batch statistics as usual but leaves the running
+    #: statistics alone: set by :func:`_statistics_frozen` for a recomputation in the backward pass.
+    _frozen: bool = False
+
     def forward(self, x: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
+        if self.training and self._frozen and row_weight is None and x.shape[0] > 1:
+            # the fused kernel with copies of the running statistics, which take its update and
+            # are dropped: the same output, and the same tensors kept for backward, as below
+            copies = [None if t is None else t.clone() for t in (self.running_mean, self.running_var)]
+            return F.batch_norm(x, *copies, self.weight, self.bias, True, self.momentum or 0.0, self.eps)
         if not self.training or (row_weight is None and x.shape[0] > 1):
             return super().forward(x)
         if row_weight is None:  # a single row; unlike nn.BatchNorm1d this is allowed
@@ -63,14 +74,27 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
         safe_n = n.clamp_min(1.0)
         mean = (x * w).sum(0) / safe_n
         var = ((x - mean) ** 2 * w).sum(0) / safe_n
-        with torch.no_grad():
-            momentum = self.momentum * (n > 1).to(x.dtype)
-            unbiased = var * n / (n - 1).clamp_min(1.0)
-            self.running_mean.lerp_(mean.detach(), momentum)
-            self.running_var.lerp_(unbiased.detach(), momentum)
-            self.num_batches_tracked.add_(1)
+        if not self._frozen:
+            with torch.no_grad():
+                momentum = self.momentum * (n > 1).to(x.dtype)
+                unbiased = var * n / (n - 1).clamp_min(1.0)
+                self.running_mean.lerp_(mean.detach(), momentum)
+                self.running_var.lerp_(unbiased.detach(), momentum)
+                self.num_batches_tracked.add_(1)
         out = (x - mean) * torch.rsqrt(var + self.eps)
         return out * self.weight + self.bias if self.affine else out
+
+
+@contextlib.contextmanager
+def _statistics_frozen(norms: Sequence[MaskedBatchNorm1d], frozen: bool = True) -> Iterator[None]:
+    """Within the block, ``norms`` leave their running statistics alone (when ``frozen``)."""
+    for bn in norms:
+        bn._frozen = frozen
+    try:
+        yield
+    finally:
+        for bn in norms:
+            bn._frozen = False
 
 
 class ResBlock(nn.Module):
@@ -211,6 +235,11 @@ class GrabNetRefiner(nn.Module):
         centre (str): object-centric frame: ``"xyz"`` (default), ``"horizontal"`` (vertical
             component of the centroid zeroed, as the authors' release does; needs D = 3) or
             ``"none"``.
+        recompute (bool): while training with gradients, keep only the inputs for the backward
+            pass and run the blocks again there (``torch.utils.checkpoint``) instead of keeping
+            their activations: less memory for one more forward pass of Φ. The BatchNorms update
+            their running statistics once, in the first pass; the outputs, the gradients and the
+            statistics are those without it (``tests/test_grabnet.py``). Default False.
 
     Shape:
         - context: (R, J, D), the pose y; the joints of both arms are ignored (masked with m)
@@ -243,6 +272,7 @@ class GrabNetRefiner(nn.Module):
         hidden: int = 128,
         width: int = 256,
         centre: str = "xyz",
+        recompute: bool = False,
     ) -> None:
         super().__init__()
         arm_index = torch.as_tensor(arm_index, dtype=torch.long)
@@ -267,6 +297,7 @@ class GrabNetRefiner(nn.Module):
         self.block2 = ResBlock(width + in0, width, hidden)
         self.head = nn.Linear(width, self.out_features)
         self.fold_in_eval = True
+        self.recompute = bool(recompute)
         self._folded: tuple | None = None  # see _folded_weights
         self._bps_cache: tuple | None = None  # see _bps_products
 
@@ -302,6 +333,8 @@ class GrabNetRefiner(nn.Module):
                 if self.bps_norm is not None:
                     parts.insert(0, bps if bps_index is None else bps.index_select(0, bps_index))
                 out = self._folded_forward(torch.cat(parts, dim=-1), weights)
+        elif self.recompute and self.training and torch.is_grad_enabled():
+            out = self._recomputed_forward(parts, bps, row_weight, bps_index)
         else:
             out = self._forward(parts, bps, row_weight, bps_index)
         arm = out[:, : self.out_features - self.fingers].unflatten(-1, (-1, self.dims))
@@ -322,6 +355,21 @@ class GrabNetRefiner(nn.Module):
         h = self.block1(x0[0] if len(x0) == 1 else x0, row_weight)
         h = self.block2([*x0, h], row_weight)  # the input [X0, h] of CoarseNet's second block
         return self.head(h)  # (R, A·D + F)
+
+    def _recomputed_forward(self, parts, bps, row_weight, bps_index) -> torch.Tensor:
+        """:meth:`_forward` under a non-reentrant checkpoint: its activations are not kept but
+        recomputed when the backward pass needs them, with the running statistics frozen then, so
+        that they are updated by the first pass alone."""
+        norms = [m for m in self.modules() if isinstance(m, MaskedBatchNorm1d)]
+        passes = 0
+
+        def run(parts, bps, row_weight, bps_index):
+            nonlocal passes
+            again, passes = passes > 0, passes + 1
+            with _statistics_frozen(norms, again):
+                return self._forward(list(parts), bps, row_weight, bps_index)  # _forward extends its list
+
+        return checkpoint(run, parts, bps, row_weight, bps_index, use_reentrant=False)
 
     # -- evaluation: the BatchNorms folded into the products ------------------------------------
     def _can_fold(self) -> bool:

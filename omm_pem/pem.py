@@ -118,6 +118,8 @@ class PoseEnsembleModule(nn.Module):
         refiner_hidden (int): Φ's ResBlock inner width. Default 128.
         refiner_width (int): Φ's ResBlock output width. Default 256.
         refiner_centre (str): Φ's object-centric frame, see :class:`GrabNetRefiner`.
+        refiner_recompute (bool): Φ recomputes its activations in the backward pass instead of
+            keeping them (``GrabNetRefiner(recompute=True)``). Default False.
         classifier_hidden (int): φ_c2's hidden width. Default 256.
         decoder (bool): build a Ψ MLP from the human feature g_h; without it the caller passes
             ``base_pose``. Default True.
@@ -179,6 +181,7 @@ class PoseEnsembleModule(nn.Module):
         pack_objects: bool = True,
         selected_in_eval: bool = True,
         bps_table: bool = True,
+        refiner_recompute: bool = False,
     ) -> None:
         super().__init__()
         if tau <= 0:
@@ -190,7 +193,7 @@ class PoseEnsembleModule(nn.Module):
         self.classifier = ContactClassifier(feature_dim, label_dim, classifier_hidden)  # φ_c2
         self.refiner = GrabNetRefiner(  # Φ
             num_joints, dims, markers, arm_index, bps_size, fingers,
-            hidden=refiner_hidden, width=refiner_width, centre=refiner_centre,
+            hidden=refiner_hidden, width=refiner_width, centre=refiner_centre, recompute=refiner_recompute,
         )  # fmt: skip
         self.register_buffer("arm_index", torch.as_tensor(arm_index, dtype=torch.long), persistent=False)
         out = num_joints * dims + 2 * fingers

@@ -38,13 +38,23 @@ def test_every_stable_key_is_reported(result):
                                          "batched_teacher_forcing",
                                          "bps_table_training_pass"}
     assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
-    for runs in (result["train_b128_peak_mb_runs"], result["recompute_gru_variant"]["train_b128_peak_mb_runs"]):
+    lean = result["recompute_variant"]
+    for runs in (result["train_b128_peak_mb_runs"], result["recompute_gru_variant"]["train_b128_peak_mb_runs"],
+                 lean["train_b128_peak_mb_runs"]):
         for run in runs:  # the high-water mark after each training step
             assert len(run) == result["train_b128_peak_steps"] == 3 and min(run) > 0  # quick
     assert result["train_b128_peak_mb"] >= result["train_b128_first_step_peak_mb"] > 0
     variant = result["recompute_gru_variant"]
     assert variant["recompute_gru"] is True and variant["train_b128_peak_mb"] > 0
     assert "recompute_gru=True" in bench.format_report(result)
+    # both switches: the same useful FLOPs (what is recomputed counts once), less held at the peak
+    assert lean["recompute_gru"] is True and lean["recompute_refiner"] is True
+    assert lean["train_b128_flops_per_sample"] == pytest.approx(result["train_b128_flops_per_sample"], rel=1e-9)
+    assert "recompute_gru=True, recompute_refiner=True" in bench.format_report(result)
+    # what the tensors held (glibc's malloc, read after every ATen call) lies below the resident peak,
+    # which adds torch's own code and the allocator's kept pages
+    assert 0 < result["train_b128_live_peak_mb"] < result["train_b128_peak_mb"]
+    assert 0 < lean["train_b128_live_peak_mb"] < result["train_b128_live_peak_mb"]
     assert "matmul rate" in bench.format_report(result)
     assert result["infer_b1_compiled_ms"] is None  # --quick does not compile (it takes minutes)
     assert "compiled inference: not measured" in bench.format_report(result)

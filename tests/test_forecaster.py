@@ -142,3 +142,27 @@ def test_config_round_trip_and_mismatched_batch():
         model(bad)
     with pytest.raises(ValueError, match="past"):
         model(tiny_batch(cfg), past="future")
+
+
+def test_memory_switches_give_the_same_training_step():
+    """``recompute_gru`` and ``recompute_refiner`` trade memory for time only: one training step
+    gives the same loss, gradients and BatchNorm statistics as the plain model (the Gumbel noise
+    drawn from the same seed)."""
+    cfg = tiny()
+    batch = tiny_batch(cfg, B=4)
+    arm_index = torch.tensor(cfg.arm_index)
+    results = []
+    for lean in (False, True):
+        torch.manual_seed(0)
+        model = BimanualForecaster(dataclasses.replace(cfg, recompute_gru=lean, recompute_refiner=lean)).train()
+        torch.manual_seed(1)
+        loss = ForecastLoss(arm_index)(model(batch), batch)["total"]
+        loss.backward()
+        results.append((loss.detach(), {n: p.grad for n, p in model.named_parameters()}, dict(model.named_buffers())))
+    (loss, grads, buffers), (lean_loss, lean_grads, lean_buffers) = results
+    torch.testing.assert_close(lean_loss, loss)
+    assert lean_grads.keys() == grads.keys()
+    for name in grads:
+        torch.testing.assert_close(lean_grads[name], grads[name], rtol=1e-4, atol=1e-6, msg=name)
+    for name in buffers:
+        torch.testing.assert_close(lean_buffers[name], buffers[name], msg=name)

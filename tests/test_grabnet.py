@@ -296,3 +296,52 @@ def test_folded_bps_products_are_kept_over_a_rollout_and_follow_every_change():
     with torch.inference_mode():  # no version counter: the rows are gathered as without a table
         check(torch.rand(3, 16))
     assert phi._bps_cache is before
+
+
+@pytest.mark.parametrize("table", [False, True])
+@pytest.mark.parametrize("masked", [False, True])
+def test_recompute_gives_the_same_outputs_gradients_and_statistics_and_keeps_less(table, masked):
+    """``recompute=True`` keeps only Φ's inputs for the backward pass and runs its blocks again
+    there: the outputs, every gradient (also the inputs') and the running statistics equal the
+    plain refiner's bit for bit; the statistics are updated once, not twice; and fewer bytes are
+    kept for the backward pass. Both BatchNorm paths are covered: the fused one (every row counts)
+    and the weighted one (a row mask; a BPS table's use counts)."""
+    torch.manual_seed(4)
+    skel = Skeleton.kit_mmm(fingers=False)
+    R, U, P = 12, 4, 16
+    index = torch.tensor([0, 0, 1, 1, 1, 3, 3, 2, 0, 3, 3, 3])
+    row_weight = (torch.arange(R) % 3 > 0) if masked else None
+    plain = GrabNetRefiner(53, 3, 4, skel.arm_index, bps_size=P, hidden=32, width=24).train()
+    lean = copy.deepcopy(plain)
+    lean.recompute = True
+    context = torch.randn(R, 53, 3, requires_grad=True)
+    markers, side = torch.randn(R, 4, 3), torch.randint(0, 2, (R,))
+    bps = torch.rand(U, P) if table else torch.rand(R, P)
+    extra = {"bps_index": index} if table else {}
+
+    def run(phi):
+        kept = []
+
+        def pack(t):
+            kept.append(t.untyped_storage().nbytes())
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            out = phi(context, markers, bps, side, row_weight=row_weight, **extra)
+        grads = torch.autograd.grad(out.square().sum(), [context, *phi.parameters()])
+        return out, grads, sum(kept)
+
+    for _ in range(2):  # the second step starts from statistics that the first updated
+        out, grads, kept = run(plain)
+        lean_out, lean_grads, lean_kept = run(lean)
+        assert torch.equal(lean_out, out)
+        for a, b in zip(lean_grads, grads, strict=True):
+            assert torch.equal(a, b)
+        for (name, a), b in zip(lean.named_buffers(), plain.buffers(), strict=True):
+            assert torch.equal(a, b), name
+        assert lean_kept < kept / 2
+    assert int(lean.block1.bn1.num_batches_tracked) == 2
+    # in evaluation, and without gradients in training, nothing is recomputed: the same function
+    lean.eval(), plain.eval()
+    with torch.no_grad():
+        assert torch.equal(lean(context, markers, bps, side, **extra), plain(context, markers, bps, side, **extra))

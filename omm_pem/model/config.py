@@ -44,6 +44,9 @@ class ForecasterConfig:
             and recompute their gates there (``GraphGRU(recompute=True)``): less memory in
             training for some more time; the results are the same. Off by default: on a GPU,
             PyTorch's fused GRU is faster.
+        recompute_refiner: the refiner Φ keeps only its inputs for the backward pass and runs
+            again there (``GrabNetRefiner(recompute=True)``): less memory in training for one more
+            forward pass of Φ; the results are the same. Off by default.
     """
 
     num_joints: int = 53
@@ -72,6 +75,7 @@ class ForecasterConfig:
     pack_objects: bool = True
     bps_table: bool = True
     recompute_gru: bool = False
+    recompute_refiner: bool = False
 
     def __post_init__(self) -> None:
         self.arm_index = tuple(tuple(int(i) for i in row) for row in self.arm_index)

@@ -60,7 +60,7 @@ class StageHeads(nn.Module):
                 refiner_hidden=c.refiner_hidden, refiner_width=c.refiner_width,
                 refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
                 decoder_hidden=c.head_hidden, displacement=displacement, tau=c.tau,
-                pack_objects=c.pack_objects, bps_table=c.bps_table,
+                pack_objects=c.pack_objects, bps_table=c.bps_table, refiner_recompute=c.recompute_refiner,
             )  # fmt: skip
         else:
             self.object_head = mlp(c.hidden + c.num_classes, c.head_hidden, c.markers * c.dims)
