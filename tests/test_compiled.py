@@ -48,13 +48,22 @@ def test_compiled_forward_equals_eager(models, past):
 
 
 def test_new_data_of_the_same_shape_reuses_the_graphs_and_stays_equal(models):
+    """Batches of the same shape with other numbers of real objects run the graphs already made:
+    nothing is compiled again (TorchDynamo's count of compiled frames stays), and the forecasts
+    stay equal to the eager model's."""
     model, fast = models
-    for seed in (1, 2):
+    fast(_batch(model.config))  # compiled (once, for the module) before counting
+    compiled = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    real = set()
+    for seed in (1, 2, 4):
         batch = _batch(model.config, seed=seed)
+        real.add(tuple(batch.object_mask.sum(1).tolist()))
         with torch.no_grad():
             want = model(batch).forecast
         got = fast(batch).forecast
         assert _close(want.objects, got.objects) and _close(want.human, got.human)
+    assert len(real) > 1, "the test needs batches with different numbers of real objects"
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == compiled
 
 
 def test_gated_objects_are_bitwise_still_through_the_compiled_rollout(models):
@@ -76,7 +85,7 @@ def test_the_bimanual_configuration_with_plain_heads_compiles_without_a_reconstr
     batch = _batch(cfg, seed=6)
     with torch.no_grad():
         want = model(batch)
-    got = CompiledForecaster(model, mode="default")(batch)
+    got = CompiledForecaster(model, mode="default", cpp_wrapper=False)(batch)  # the Python wrapper too
     assert got.reconstruction is None and want.reconstruction is None
     assert _close(want.forecast.human, got.forecast.human) and _close(want.forecast.objects, got.forecast.objects)
 

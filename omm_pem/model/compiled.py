@@ -11,7 +11,8 @@ the reconstruction stage, the encoding of the bimanual past, and one rollout ste
 times). With the default ``mode="max-autotune-no-cudagraphs"`` and ``freeze=True``, Inductor
 treats the weights as constants: it folds Φ's BatchNorms into its products at compile time, fuses
 the element-wise work of a step into a few kernels, and on a CPU may pick its own small-matrix
-kernels over prepacked weights where it measures them faster.
+kernels over prepacked weights where it measures them faster. With ``cpp_wrapper=True`` each graph
+is called through generated C++ rather than Python, which shortens the T2 calls of a rollout.
 
 **What stays the same.** The forward pass is :meth:`BimanualForecaster.forward` itself, run on
 a private copy of the model whose ``reconstruct``, ``encode_past`` and ``rollout_step`` are the
@@ -64,6 +65,9 @@ class CompiledForecaster:
             compile, faster to run); ``"default"`` compiles in a fraction of the time.
         freeze (bool): let Inductor treat the weights as constants (``torch._inductor.config.freezing``).
             Default True.
+        cpp_wrapper (bool): let Inductor call each graph's kernels from generated C++ instead of
+            Python (``torch._inductor.config.cpp_wrapper``): less overhead per call, which matters
+            for a rollout of many small steps, at about twice the compile time. Default True.
 
     Call it like the model in evaluation mode: ``fast(batch, past=..., ground_truth_labels=...)``
     returns a :class:`ForecastOutput`.
@@ -78,19 +82,33 @@ class CompiledForecaster:
         model: BimanualForecaster,
         mode: str = "max-autotune-no-cudagraphs",
         freeze: bool = True,
+        cpp_wrapper: bool = True,
     ) -> None:
         if not isinstance(model, BimanualForecaster):
             raise TypeError(f"model: expected a BimanualForecaster, got {type(model).__name__}")
         if mode not in COMPILE_MODES:
             raise ValueError(f"mode: expected one of {COMPILE_MODES}, got {mode!r}")
-        self.mode, self.freeze = mode, bool(freeze)
+        self.mode, self.freeze, self.cpp_wrapper = mode, bool(freeze), bool(cpp_wrapper)
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        # Static shapes: the GRUs run every slot, so that the rollout does not pass the graph the
+        # rows of the real nodes, whose number changes with the data and would compile a graph for each.
+        for gru in (getattr(self.model, "rec_gru", None), self.model.fc_gru):
+            if gru is not None:
+                gru.pack_nodes = False
         # Instance attributes shadow the methods that forward() calls: the copy runs its own forward
         # pass with the compiled graphs in their place.
         if not model.config.bimanual_input:
             self.model.reconstruct = torch.compile(self.model.reconstruct, mode=mode, dynamic=False)
-        for name in ("encode_past", "rollout_step"):
-            setattr(self.model, name, torch.compile(getattr(self.model, name), mode=mode, dynamic=False))
+        self.model.encode_past = torch.compile(self.model.encode_past, mode=mode, dynamic=False)
+        step = torch.compile(self.model.rollout_step, mode=mode, dynamic=False)
+
+        def rollout_step(h, previous, *args, advance: bool = True, **kwargs):
+            # One graph for every step: the first step's inputs are slices of the past (other
+            # strides), and the last one would not advance; it does here, and its state is unused.
+            previous = tuple(None if t is None else t.contiguous() for t in previous)
+            return step(h.contiguous(), previous, *args, advance=True, **kwargs)
+
+        self.model.rollout_step = rollout_step
 
     @property
     def config(self):
@@ -119,5 +137,5 @@ class CompiledForecaster:
         """Compiler settings, active whenever a call may compile (the first call of each shape)."""
         stack = contextlib.ExitStack()
         stack.enter_context(torch._dynamo.config.patch(allow_rnn=True))  # F_enc's and F_dec's nn.GRU
-        stack.enter_context(torch._inductor.config.patch(freezing=self.freeze))
+        stack.enter_context(torch._inductor.config.patch(freezing=self.freeze, cpp_wrapper=self.cpp_wrapper))
         return stack
