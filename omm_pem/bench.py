@@ -343,7 +343,7 @@ def live_peak_train_memory_mb(batch_size: int, device: torch.device, steps: int 
     cannot be read (another C library). A lower bound: memory a kernel allocates and frees within
     one call is not seen."""
     code = (
-        "import torch\n"
+        "import contextlib, torch\n"
         "from omm_pem.bench import _model_and_batch, _loss_fn, _MallocHighWater\n"
         f"torch.set_num_threads({torch.get_num_threads()})\n"
         f"device = torch.device({str(device)!r})\n"
@@ -354,7 +354,7 @@ def live_peak_train_memory_mb(batch_size: int, device: torch.device, steps: int 
         "watch = _MallocHighWater() if device.type == 'cpu' else None\n"
         "if watch is not None and not watch.available: raise SystemExit(3)\n"
         f"for _ in range({steps}):\n"
-        "    with watch if watch is not None else torch.enable_grad():\n"
+        "    with watch if watch is not None else contextlib.nullcontext():\n"
         "        opt.zero_grad(set_to_none=True)\n"
         "        loss_fn(model(batch), batch)['total'].backward()\n"
         "        opt.step()\n"

@@ -98,8 +98,10 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     (tmp_path / "b.json").write_text(json.dumps(result))
     assert page.main(["--bench", str(tmp_path / "b.json"), "--out", str(tmp_path / "b.md"), "--notes", "none"]) == 0
     text = (tmp_path / "b.md").read_text()
-    for section in ("## Against the targets", "## Training", "## Inference", "## Fast paths", "## Data path"):
+    for section in ("## Against the targets", "## Training", "## Memory", "## Inference", "## Fast paths",
+                    "## Data path"):
         assert section in text
+    assert "| `recompute_gru=True`, `recompute_refiner=True` |" in text
     rows = page.targets(result)
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
     assert f"{result['infer_b1_ms']:.1f} ms" in text and "compiled" not in rows[0][1]  # --quick: not compiled

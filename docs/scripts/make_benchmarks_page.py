@@ -106,16 +106,27 @@ def render_page(b: dict, notes: str | None = None) -> str:
     lines.append(f"| plain heads (w/o OMM + PEM) | 128 | | | | {b['plain_heads_train_b128_samples_per_s']:.1f} | "
                  f"{b['plain_heads_train_b128_flops_per_sample'] / 1e6:.0f} | "
                  f"{100 * b['plain_heads_train_b128_flop_fraction']:.1f} % |")  # fmt: skip
-    variant = b.get("recompute_gru_variant")
-    if variant:
-        lines += ["", f"With `recompute_gru={variant['recompute_gru']}` (the graph GRUs keep only their inputs and "
-                  "outputs and recompute their gates in the backward pass), the same batch-128 step runs at "
-                  f"{variant['train_b128_samples_per_s']:.1f} samples/s with a peak of "
-                  f"{variant['train_b128_peak_mb']:.0f} MB (median of "
-                  f"{', '.join(f'{max(r):.0f}' for r in variant['train_b128_peak_mb_runs'])} MB; "
-                  f"{variant.get('train_b128_first_step_peak_mb', variant['train_b128_peak_mb']):.0f} MB after the "
-                  f"first step), against {b['train_b128_samples_per_s']:.1f} samples/s and "
-                  f"{b['train_b128_peak_mb']:.0f} MB above."]
+    lines += ["", "## Memory", "",
+              "Batch-128 training. The resident peak is that of a fresh process (torch's own code and data "
+              "included) over the steps above, the median over processes; the live peak is the most that the "
+              "tensors and torch's other allocations held at any moment (glibc's `mallinfo2`, read after every "
+              "ATen call, over 3 steps in another fresh process): the difference is mostly freed memory that "
+              "the allocator keeps resident. The switches trade time for memory; the FLOPs counted are the "
+              "useful ones (what is recomputed counts once).", "",
+              "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
+              "| live peak |", "|---|---|---|---|---|---|"]  # fmt: skip
+    configs = [("defaults", b)] + [
+        (", ".join(f"`{k}={v}`" for k, v in b[key].items() if k.startswith("recompute_")), b[key])
+        for key in ("recompute_gru_variant", "recompute_variant") if key in b
+    ]
+    for name, v in configs:
+        fraction = v.get("train_b128_flop_fraction")
+        live = v.get("train_b128_live_peak_mb")
+        lines.append(f"| {name} | {v['train_b128_samples_per_s']:.1f} | "
+                     f"{'' if fraction is None else f'{100 * fraction:.1f} %'} | {v['train_b128_peak_mb']:.0f} MB "
+                     f"({', '.join(f'{max(r):.0f}' for r in v.get('train_b128_peak_mb_runs', []))}) | "
+                     f"{v.get('train_b128_first_step_peak_mb', v['train_b128_peak_mb']):.0f} MB | "
+                     f"{'' if live is None else f'{live:.0f} MB'} |")  # fmt: skip
     lines += ["", "## Inference", "", "| batch | time | samples/s | MFLOP/sample |", "|---|---|---|---|",
               f"| 1 | {b['infer_b1_ms']:.1f} ms | {1e3 / b['infer_b1_ms']:.1f} | |",
               f"| 128 | {128 / b['infer_b128_samples_per_s'] * 1e3:.0f} ms | {b['infer_b128_samples_per_s']:.0f} | "

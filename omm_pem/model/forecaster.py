@@ -256,11 +256,16 @@ class BimanualForecaster(nn.Module):
         Args:
             h (Tensor): F_dec's state, (B, N+1, H).
             previous (tuple): ŷ^{t-1} (B, J, D), its fingers (B, 2, F) or None, x̂^{t-1} (B, N, K, D).
-            labels, entity_labels, mask, node_mask: as :meth:`forecast` builds them.
+            labels (Tensor): (B, N, C) object labels, as :meth:`forecast` builds them.
+            entity_labels (Tensor): (B, N+1, C+1) entity labels, the human last.
+            mask (Tensor): (B, N) bool, the real objects.
+            node_mask (Tensor): (B, N+1) bool, the real nodes (the human always).
             rows (Tensor | None): ``GraphGRU.real_rows(node_mask)``, or None to run every slot.
             sides (Tensor): (B, 2) long, the sides the PEM refines in order.
             bps (Tensor | None): (B, N, P).
-            alpha_override, contact_override, refiner_objects: as for the stage heads.
+            alpha_override (Tensor | None): as for the stage heads (the "w/ GT" motion labels).
+            contact_override (Tensor | None): as for the stage heads (the "w/ GT" contacts).
+            refiner_objects (Tensor | None): as for the stage heads (the objects Φ conditions on).
             advance (bool): also compute the next state; False returns ``h`` itself.
 
         Returns:
