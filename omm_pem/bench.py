@@ -12,8 +12,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
   ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
-  (:func:`live_peak_train_memory_mb`: what the tensors held, before the allocator's kept pages),
-  also with the memory-for-time switches ``recompute_gru`` and ``recompute_refiner``;
+  (:func:`train_memory`: what was allocated, before the allocator's kept pages), also with the
+  memory-for-time switches ``recompute_gru`` and ``recompute_refiner`` (with ``--quick``: both
+  switches together, memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping);
@@ -303,69 +304,61 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
 PEAK_STEPS = 5
 
 
-def peak_train_memory_mb(batch_size: int, device: torch.device, runs: int = 5, steps: int = PEAK_STEPS,
-                         **config) -> list[list[float]]:
-    """Peak memory after each of ``steps`` training steps at ``batch_size``, in each of ``runs``
-    fresh processes (the peak varies by tens to hundreds of MB between processes): one list of
-    ``steps`` high-water marks per process. (Linux's ``VmHWM`` is recorded lazily and can read a
-    few hundred kB lower after a step than after the one before, so the peak of a process is the
-    largest of its marks.)"""
-    return [_peak_train_memory_once(batch_size, device, steps, **config) for _ in range(runs)]
+def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: int = PEAK_STEPS,
+                 **config) -> dict[str, Any]:
+    """Peak memory of ``steps`` training steps at ``batch_size``, each of ``runs`` in a fresh process
+    (the peak varies by tens to hundreds of MB between processes).
+
+    - ``train_b128_peak_mb_runs``: per process, the high-water mark after each step (CPU: the
+      resident set, torch's own code and data included; CUDA: ``torch.cuda.max_memory_allocated``);
+      ``train_b128_peak_mb`` is the median over processes of their largest mark (Linux's ``VmHWM``
+      is recorded lazily and can read a few hundred kB lower after a step than after the one
+      before), ``train_b128_first_step_peak_mb`` that of the first step's.
+    - ``train_b128_live_peak_mb``, from the first process: the most that was allocated at any moment
+      (CUDA: the same as its peak; a CPU with glibc: the bytes malloc had handed out, read after
+      every ATen call by :class:`_MallocHighWater`), which is what training needs before the
+      allocator's freed-but-kept pages. None where it cannot be read (another C library). A lower
+      bound: memory that a kernel allocates and frees within one call is not seen.
+    """
+    marks, live = [], None
+    for run in range(runs):
+        steps_marks, watched = _train_memory_once(batch_size, device, steps, watch=run == 0, **config)
+        marks.append(steps_marks)
+        live = watched if run == 0 else live
+    return {**_peak_summary(marks), "train_b128_live_peak_mb": live}
 
 
-def _peak_train_memory_once(batch_size: int, device: torch.device, steps: int = PEAK_STEPS, **config) -> list[float]:
-    code = (
-        "import torch\n"
-        "from omm_pem.bench import _model_and_batch, _loss_fn, _peak_rss_mb\n"
-        f"torch.set_num_threads({torch.get_num_threads()})\n"
-        f"device = torch.device({str(device)!r})\n"
-        f"model, batch = _model_and_batch({batch_size}, device, **{config!r})\n"
-        "loss_fn = _loss_fn(model, device)\n"
-        "opt = torch.optim.Adam(model.parameters(), lr=1e-4)\n"
-        "model.train()\n"
-        f"for _ in range({steps}):\n"
-        "    opt.zero_grad(set_to_none=True)\n"
-        "    loss_fn(model(batch), batch)['total'].backward()\n"
-        "    opt.step()\n"
-        "    if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
-        "    else: print(_peak_rss_mb())\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return [float(line) for line in out.stdout.strip().splitlines()[-steps:]]
-
-
-def live_peak_train_memory_mb(batch_size: int, device: torch.device, steps: int = 3, **config) -> float | None:
-    """The most memory the tensors of batch-128 training held at any moment over ``steps`` steps,
-    in a fresh process: on CUDA ``torch.cuda.max_memory_allocated``; on a CPU with glibc the bytes
-    malloc had handed out (``mallinfo2``), read after every ATen call, which is what the process
-    needs before its allocator's free-but-kept pages. The resident peak of
-    :func:`peak_train_memory_mb` adds those pages and torch's own code and data. None where it
-    cannot be read (another C library). A lower bound: memory a kernel allocates and frees within
-    one call is not seen."""
+def _train_memory_once(batch_size: int, device: torch.device, steps: int, watch: bool,
+                       **config) -> tuple[list[float], float | None]:
     code = (
         "import contextlib, torch\n"
-        "from omm_pem.bench import _model_and_batch, _loss_fn, _MallocHighWater\n"
+        "from omm_pem.bench import _model_and_batch, _loss_fn, _peak_rss_mb, _MallocHighWater\n"
         f"torch.set_num_threads({torch.get_num_threads()})\n"
         f"device = torch.device({str(device)!r})\n"
         f"model, batch = _model_and_batch({batch_size}, device, **{config!r})\n"
         "loss_fn = _loss_fn(model, device)\n"
         "opt = torch.optim.Adam(model.parameters(), lr=1e-4)\n"
         "model.train()\n"
-        "watch = _MallocHighWater() if device.type == 'cpu' else None\n"
-        "if watch is not None and not watch.available: raise SystemExit(3)\n"
+        f"watch = _MallocHighWater() if {watch!r} and device.type == 'cpu' else None\n"
         f"for _ in range({steps}):\n"
-        "    with watch if watch is not None else contextlib.nullcontext():\n"
+        "    with watch if watch is not None and watch.available else contextlib.nullcontext():\n"
         "        opt.zero_grad(set_to_none=True)\n"
         "        loss_fn(model(batch), batch)['total'].backward()\n"
         "        opt.step()\n"
-        "print(torch.cuda.max_memory_allocated(device) / 2**20 if watch is None else watch.peak / 2**20)\n"
+        "    if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
+        "    else: print(_peak_rss_mb())\n"
+        "if watch is not None: print('live', watch.peak / 2**20 if watch.available else None)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    if out.returncode == 3:
-        return None
-    if out.returncode:
-        raise RuntimeError(f"the live-memory measurement failed:\n{out.stderr}")
-    return float(out.stdout.strip().splitlines()[-1])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    lines = out.stdout.strip().splitlines()
+    live = None
+    if lines and lines[-1].startswith("live "):
+        value = lines.pop().split()[1]
+        live = None if value == "None" else float(value)
+    marks = [float(line) for line in lines[-steps:]]
+    if watch and device.type == "cuda":
+        live = max(marks)
+    return marks, live
 
 
 class _MallocHighWater(TorchDispatchMode):
@@ -522,25 +515,21 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     runs = 1 if quick else 5
     steps = 3 if quick else PEAK_STEPS
     result["train_b128_peak_steps"] = steps
-    result.update(_peak_summary(peak_train_memory_mb(128, dev, runs=runs, steps=steps, **model)))
-    result["train_b128_live_peak_mb"] = live_peak_train_memory_mb(128, dev, **model)
+    result.update(train_memory(128, dev, runs=runs, steps=steps, **model))
     # The memory-for-time switches: the graph GRUs' gates, then also the refiner's activations,
-    # recomputed in the backward pass.
-    variants = {
-        "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
-        "recompute_variant": {"recompute_gru": True, "recompute_refiner": True},
-    }
+    # recomputed in the backward pass. --quick measures both together, and their memory only.
+    variants = {"recompute_variant": {"recompute_gru": True, "recompute_refiner": True}}
+    if not quick:
+        variants = {"recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)}, **variants}
     for key, switches in variants.items():
         other = {**model, **switches}
-        step = train_step(128, dev, repeats, warmup, **other)
-        result[key] = {
-            **switches, "train_b128_samples_per_s": step["samples_per_s"],
-            "train_b128_flops_per_sample": step["flops_per_sample"],
-            "train_b128_flop_fraction": step["flops_per_sample"] * 128 / step["step"] / rate,
-            **_peak_summary(peak_train_memory_mb(128, dev, runs=runs, steps=steps, **other)),
-            "train_b128_live_peak_mb": live_peak_train_memory_mb(128, dev, **other),
-        }
-    result["fast_paths"] = fast_paths(dev, repeats, warmup, **model)
+        result[key] = {**switches, **train_memory(128, dev, runs=runs, steps=steps, **other)}
+        if not quick:
+            step = train_step(128, dev, repeats, warmup, **other)
+            result[key].update(train_b128_samples_per_s=step["samples_per_s"],
+                               train_b128_flops_per_sample=step["flops_per_sample"],
+                               train_b128_flop_fraction=step["flops_per_sample"] * 128 / step["step"] / rate)
+    result["fast_paths"] = fast_paths(dev, 1 if quick else repeats, warmup, **model)
     if data:
         result.update(data_path_fresh_process(quick))
     # Measured again at the end, the higher counts: a machine that got busier mid-run does not
@@ -599,10 +588,10 @@ def format_report(result: dict[str, Any]) -> str:
             continue
         switches = ", ".join(f"{k}={v}" for k, v in variant.items() if k.startswith("recompute_"))
         live = variant.get("train_b128_live_peak_mb")
-        lines.append(f"with {switches}: train b128 {variant['train_b128_samples_per_s']:.1f} samples/s"
-                     + (f" ({100 * variant['train_b128_flop_fraction']:.1f}% of the matmul rate)"
-                        if "train_b128_flop_fraction" in variant else "")
-                     + f", peak memory {variant['train_b128_peak_mb']:.0f} MB "
+        speed = (f"{variant['train_b128_samples_per_s']:.1f} samples/s "
+                 f"({100 * variant['train_b128_flop_fraction']:.1f}% of the matmul rate), "
+                 if "train_b128_samples_per_s" in variant else "")
+        lines.append(f"with {switches}: train b128 {speed}peak memory {variant['train_b128_peak_mb']:.0f} MB "
                      f"({variant['train_b128_first_step_peak_mb']:.0f} MB after the first step"
                      + (f", live peak {live:.0f} MB)" if live is not None else ")"))
     for name, v in result["fast_paths"].items():

@@ -39,17 +39,14 @@ def test_every_stable_key_is_reported(result):
                                          "bps_table_training_pass"}
     assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
     lean = result["recompute_variant"]
-    for runs in (result["train_b128_peak_mb_runs"], result["recompute_gru_variant"]["train_b128_peak_mb_runs"],
-                 lean["train_b128_peak_mb_runs"]):
+    for runs in (result["train_b128_peak_mb_runs"], lean["train_b128_peak_mb_runs"]):
         for run in runs:  # the high-water mark after each training step
             assert len(run) == result["train_b128_peak_steps"] == 3 and min(run) > 0  # quick
     assert result["train_b128_peak_mb"] >= result["train_b128_first_step_peak_mb"] > 0
-    variant = result["recompute_gru_variant"]
-    assert variant["recompute_gru"] is True and variant["train_b128_peak_mb"] > 0
-    assert "recompute_gru=True" in bench.format_report(result)
-    # both switches: the same useful FLOPs (what is recomputed counts once), less held at the peak
+    # --quick: both memory switches together, their memory only (the full run also times them, and
+    # measures recompute_gru alone)
+    assert "recompute_gru_variant" not in result and "train_b128_samples_per_s" not in lean
     assert lean["recompute_gru"] is True and lean["recompute_refiner"] is True
-    assert lean["train_b128_flops_per_sample"] == pytest.approx(result["train_b128_flops_per_sample"], rel=1e-9)
     assert "recompute_gru=True, recompute_refiner=True" in bench.format_report(result)
     # what the tensors held (glibc's malloc, read after every ATen call) lies below the resident peak,
     # which adds torch's own code and the allocator's kept pages
@@ -58,6 +55,14 @@ def test_every_stable_key_is_reported(result):
     assert "matmul rate" in bench.format_report(result)
     assert result["infer_b1_compiled_ms"] is None  # --quick does not compile (it takes minutes)
     assert "compiled inference: not measured" in bench.format_report(result)
+
+
+def test_recomputed_work_counts_once_in_the_useful_flops():
+    import torch
+
+    plain = bench.train_step(8, torch.device("cpu"), 1, 0, **TINY)
+    lean = bench.train_step(8, torch.device("cpu"), 1, 0, recompute_gru=True, recompute_refiner=True, **TINY)
+    assert lean["flops_per_sample"] == pytest.approx(plain["flops_per_sample"], rel=1e-9)
 
 
 def test_matmul_rate_counts_two_n_cubed():

@@ -110,7 +110,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "Batch-128 training. The resident peak is that of a fresh process (torch's own code and data "
               "included) over the steps above, the median over processes; the live peak is the most that the "
               "tensors and torch's other allocations held at any moment (glibc's `mallinfo2`, read after every "
-              "ATen call, over 3 steps in another fresh process): the difference is mostly freed memory that "
+              "ATen call, in the first of those processes): the difference is mostly freed memory that "
               "the allocator keeps resident. The switches trade time for memory; the FLOPs counted are the "
               "useful ones (what is recomputed counts once).", "",
               "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
@@ -120,9 +120,9 @@ def render_page(b: dict, notes: str | None = None) -> str:
         for key in ("recompute_gru_variant", "recompute_variant") if key in b
     ]
     for name, v in configs:
-        fraction = v.get("train_b128_flop_fraction")
+        fraction, speed = v.get("train_b128_flop_fraction"), v.get("train_b128_samples_per_s")
         live = v.get("train_b128_live_peak_mb")
-        lines.append(f"| {name} | {v['train_b128_samples_per_s']:.1f} | "
+        lines.append(f"| {name} | {'' if speed is None else f'{speed:.1f}'} | "
                      f"{'' if fraction is None else f'{100 * fraction:.1f} %'} | {v['train_b128_peak_mb']:.0f} MB "
                      f"({', '.join(f'{max(r):.0f}' for r in v.get('train_b128_peak_mb_runs', []))}) | "
                      f"{v.get('train_b128_first_step_peak_mb', v['train_b128_peak_mb']):.0f} MB | "
