@@ -320,11 +320,9 @@ def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: in
       allocator's freed-but-kept pages. None where it cannot be read (another C library). A lower
       bound: memory that a kernel allocates and frees within one call is not seen.
     """
-    marks, live = [], None
-    for run in range(runs):
-        steps_marks, watched = _train_memory_once(batch_size, device, steps, watch=run == 0, **config)
-        marks.append(steps_marks)
-        live = watched if run == 0 else live
+    first, live = _train_memory_once(batch_size, device, steps, watch=True, **config)
+    marks = [first] + [_train_memory_once(batch_size, device, steps, watch=False, **config)[0]
+                       for _ in range(runs - 1)]
     return {**_peak_summary(marks), "train_b128_live_peak_mb": live}
 
 

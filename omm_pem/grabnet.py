@@ -60,13 +60,15 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
     _frozen: bool = False
 
     def forward(self, x: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
-        if self.training and self._frozen and row_weight is None and x.shape[0] > 1:
+        if not self.training:
+            return super().forward(x)
+        if row_weight is None and x.shape[0] > 1:
+            if not self._frozen:
+                return super().forward(x)
             # the fused kernel with copies of the running statistics, which take its update and
-            # are dropped: the same output, and the same tensors kept for backward, as below
+            # are dropped: the same output, and the same tensors kept for backward
             copies = [None if t is None else t.clone() for t in (self.running_mean, self.running_var)]
             return F.batch_norm(x, *copies, self.weight, self.bias, True, self.momentum or 0.0, self.eps)
-        if not self.training or (row_weight is None and x.shape[0] > 1):
-            return super().forward(x)
         if row_weight is None:  # a single row; unlike nn.BatchNorm1d this is allowed
             row_weight = x.new_ones(x.shape[0])
         w = row_weight.to(x.dtype)[:, None]  # (R, 1)

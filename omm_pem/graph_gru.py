@@ -180,8 +180,8 @@ class GraphGRU(nn.Module):
             h = self.initial_state(m[:, 0])
         seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
         h0 = h.reshape(1, B * E, -1)
-        if self.pack_nodes and not torch.compiler.is_compiling():  # the real nodes' sequences only
-            rows = self.real_rows(node_mask)  # (R,), a data-dependent size: not in a compiled graph
+        rows = self.packed_rows(node_mask)
+        if rows is not None:  # the real nodes' sequences only
             out_r, last_r = self._sequence(seq.index_select(0, rows), h0.index_select(1, rows))
             out = out_r.new_zeros(B * E, T, self.hidden_channels).index_copy(0, rows, out_r)
             last = last_r.new_zeros(1, B * E, self.hidden_channels).index_copy(1, rows, last_r)
@@ -222,6 +222,12 @@ class GraphGRU(nn.Module):
             return torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
         last = torch.gru_cell(m.index_select(0, rows), state.index_select(0, rows), *weights)
         return state.new_zeros(B * E, self.hidden_channels).index_copy_(0, rows, last).view(B, E, -1)
+
+    def packed_rows(self, node_mask: torch.Tensor) -> torch.Tensor | None:
+        """:meth:`real_rows` where the GRU packs the real nodes (``pack_nodes``), else None. Inside
+        a compiled graph always None: the rows' number depends on the data, and the graph keeps
+        static shapes by running every slot."""
+        return self.real_rows(node_mask) if self.pack_nodes and not torch.compiler.is_compiling() else None
 
     @staticmethod
     def real_rows(node_mask: torch.Tensor) -> torch.Tensor:

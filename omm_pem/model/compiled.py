@@ -90,11 +90,10 @@ class CompiledForecaster:
             raise ValueError(f"mode: expected one of {COMPILE_MODES}, got {mode!r}")
         self.mode, self.freeze, self.cpp_wrapper = mode, bool(freeze), bool(cpp_wrapper)
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
-        # Static shapes: the GRUs run every slot, so that the rollout does not pass the graph the
-        # rows of the real nodes, whose number changes with the data and would compile a graph for each.
-        for gru in (getattr(self.model, "rec_gru", None), self.model.fc_gru):
-            if gru is not None:
-                gru.pack_nodes = False
+        # Static shapes: F_dec runs every slot, so that the (eager) rollout loop does not pass the step's
+        # graph the rows of the real nodes, whose number changes with the data and would compile a
+        # graph for each. (Inside a compiled graph the GRUs run every slot anyway: packed_rows.)
+        self.model.fc_gru.pack_nodes = False
         # Instance attributes shadow the methods that forward() calls: the copy runs its own forward
         # pass with the compiled graphs in their place.
         if not model.config.bimanual_input:

@@ -200,9 +200,7 @@ class BimanualForecaster(nn.Module):
             )  # fmt: skip
             return _stage_output(out, B, T2, sides)
         h = self.encode_past(human, fingers, objects, labels, node_mask)
-        # the real nodes once, not per step (a compiled graph keeps static shapes and runs every slot)
-        pack = self.fc_gru.pack_nodes and not torch.compiler.is_compiling()
-        rows = self.fc_gru.real_rows(node_mask) if pack else None
+        rows = self.fc_gru.packed_rows(node_mask)  # the real nodes once, not per step
         previous = (human[:, -1], None if fingers is None else fingers[:, -1], objects[:, -1])
         steps: list[HeadOutput] = []
         for k in range(T2):
@@ -260,7 +258,7 @@ class BimanualForecaster(nn.Module):
             entity_labels (Tensor): (B, N+1, C+1) entity labels, the human last.
             mask (Tensor): (B, N) bool, the real objects.
             node_mask (Tensor): (B, N+1) bool, the real nodes (the human always).
-            rows (Tensor | None): ``GraphGRU.real_rows(node_mask)``, or None to run every slot.
+            rows (Tensor | None): ``GraphGRU.packed_rows(node_mask)``, or None to run every slot.
             sides (Tensor): (B, 2) long, the sides the PEM refines in order.
             bps (Tensor | None): (B, N, P).
             alpha_override (Tensor | None): as for the stage heads (the "w/ GT" motion labels).
