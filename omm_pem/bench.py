@@ -13,8 +13,10 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
   (:func:`train_memory`: what was allocated, before the allocator's kept pages), also with the
-  memory-for-time switches ``recompute_gru`` and ``recompute_refiner`` (with ``--quick``: both
-  switches together, memory only);
+  memory-for-time switches ``recompute_gru`` and ``recompute_refiner``, and on a CPU with glibc
+  with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
+  :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes (with ``--quick``: that setting
+  alone, memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping);
@@ -303,9 +305,13 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
 #: would understate what training holds.
 PEAK_STEPS = 5
 
+#: The benchmark's low-memory setting (``low_memory_variant``): both memory switches, and glibc's
+#: malloc mapping every block of at least this many MB on its own (``train.malloc_mmap_threshold_mb``).
+LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
+
 
 def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: int = PEAK_STEPS,
-                 **config) -> dict[str, Any]:
+                 malloc_mmap_threshold_mb: float | None = None, **config) -> dict[str, Any]:
     """Peak memory of ``steps`` training steps at ``batch_size``, each of ``runs`` in a fresh process
     (the peak varies by tens to hundreds of MB between processes).
 
@@ -319,18 +325,33 @@ def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: in
       every ATen call by :class:`_MallocHighWater`), which is what training needs before the
       allocator's freed-but-kept pages. None where it cannot be read (another C library). A lower
       bound: memory that a kernel allocates and frees within one call is not seen.
+    - ``train_b128_fresh_process_samples_per_s``: the speed of the steps after the first in the
+      other processes (the first one is slowed by its watch), the median over processes of their
+      median step; None with a single process. It is the speed of a setting that holds for a whole
+      process (``malloc_mmap_threshold_mb``), which :func:`train_step` in this process cannot time.
+
+    Args:
+        malloc_mmap_threshold_mb (float | None): applied in each process before the model is built
+            (:func:`omm_pem.allocator.map_large_blocks`), as ``train.malloc_mmap_threshold_mb`` is.
     """
-    first, live = _train_memory_once(batch_size, device, steps, watch=True, **config)
-    marks = [first] + [_train_memory_once(batch_size, device, steps, watch=False, **config)[0]
-                       for _ in range(runs - 1)]
-    return {**_peak_summary(marks), "train_b128_live_peak_mb": live}
+    first, live, _ = _train_memory_once(batch_size, device, steps, True, malloc_mmap_threshold_mb, **config)
+    others = [_train_memory_once(batch_size, device, steps, False, malloc_mmap_threshold_mb, **config)
+              for _ in range(runs - 1)]
+    step_s = [statistics.median(seconds[1:]) for _, _, seconds in others if len(seconds) > 1]
+    return {**_peak_summary([first] + [marks for marks, _, _ in others]), "train_b128_live_peak_mb": live,
+            "train_b128_fresh_process_samples_per_s": batch_size / statistics.median(step_s) if step_s else None}
 
 
 def _train_memory_once(batch_size: int, device: torch.device, steps: int, watch: bool,
-                       **config) -> tuple[list[float], float | None]:
+                       malloc_mmap_threshold_mb: float | None = None,
+                       **config) -> tuple[list[float], float | None, list[float]]:
+    """One fresh process: the high-water mark after each step, the live peak (``watch``) and the
+    seconds of each step."""
     code = (
-        "import contextlib, torch\n"
-        "from omm_pem.bench import _model_and_batch, _loss_fn, _peak_rss_mb, _MallocHighWater\n"
+        "import contextlib, time, torch\n"
+        "from omm_pem.allocator import map_large_blocks\n"
+        "from omm_pem.bench import _model_and_batch, _loss_fn, _peak_rss_mb, _MallocHighWater, _sync\n"
+        f"if {malloc_mmap_threshold_mb!r} is not None: assert map_large_blocks({malloc_mmap_threshold_mb!r})\n"
         f"torch.set_num_threads({torch.get_num_threads()})\n"
         f"device = torch.device({str(device)!r})\n"
         f"model, batch = _model_and_batch({batch_size}, device, **{config!r})\n"
@@ -339,24 +360,25 @@ def _train_memory_once(batch_size: int, device: torch.device, steps: int, watch:
         "model.train()\n"
         f"watch = _MallocHighWater() if {watch!r} and device.type == 'cpu' else None\n"
         f"for _ in range({steps}):\n"
+        "    start = time.perf_counter()\n"
         "    with watch if watch is not None and watch.available else contextlib.nullcontext():\n"
         "        opt.zero_grad(set_to_none=True)\n"
         "        loss_fn(model(batch), batch)['total'].backward()\n"
         "        opt.step()\n"
-        "    if device.type == 'cuda': print(torch.cuda.max_memory_allocated(device) / 2**20)\n"
-        "    else: print(_peak_rss_mb())\n"
+        "    _sync(device)\n"
+        "    seconds = time.perf_counter() - start\n"
+        "    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == 'cuda' else _peak_rss_mb()\n"
+        "    print('step', peak, seconds)\n"
         "if watch is not None: print('live', watch.peak / 2**20 if watch.available else None)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    lines = out.stdout.strip().splitlines()
-    live = None
-    if lines and lines[-1].startswith("live "):
-        value = lines.pop().split()[1]
-        live = None if value == "None" else float(value)
-    marks = [float(line) for line in lines[-steps:]]
+    lines = [line.split() for line in out.stdout.splitlines()]
+    marks = [float(line[1]) for line in lines if line[:1] == ["step"]]
+    seconds = [float(line[2]) for line in lines if line[:1] == ["step"]]
+    live = next((None if line[1] == "None" else float(line[1]) for line in lines if line[:1] == ["live"]), None)
     if watch and device.type == "cuda":
         live = max(marks)
-    return marks, live
+    return marks, live, seconds
 
 
 class _MallocHighWater(TorchDispatchMode):
@@ -515,18 +537,31 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     result["train_b128_peak_steps"] = steps
     result.update(train_memory(128, dev, runs=runs, steps=steps, **model))
     # The memory-for-time switches: the graph GRUs' gates, then also the refiner's activations,
-    # recomputed in the backward pass. --quick measures both together, and their memory only.
-    variants = {"recompute_variant": {"recompute_gru": True, "recompute_refiner": True}}
-    if not quick:
-        variants = {"recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)}, **variants}
+    # recomputed in the backward pass; and on a CPU with glibc the low-memory setting, both switches
+    # with malloc mapping large blocks on their own (train.malloc_mmap_threshold_mb), a setting of
+    # the whole process, timed in its own processes. --quick measures the last one, its memory only.
+    from .allocator import glibc_malloc
+
+    both = {"recompute_gru": True, "recompute_refiner": True}
+    low = {**both, "malloc_mmap_threshold_mb": LOW_MEMORY_MMAP_THRESHOLD_MB}
+    has_low = dev.type == "cpu" and glibc_malloc()
+    if quick:
+        variants = {"low_memory_variant": low} if has_low else {"recompute_variant": both}
+    else:
+        variants = {"recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
+                    "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
     for key, switches in variants.items():
         other = {**model, **switches}
         result[key] = {**switches, **train_memory(128, dev, runs=runs, steps=steps, **other)}
-        if not quick:
+        if quick:
+            continue
+        if "malloc_mmap_threshold_mb" in switches:  # the same useful FLOPs as the defaults
+            speed, flops = result[key]["train_b128_fresh_process_samples_per_s"], result["train_b128_flops_per_sample"]
+        else:
             step = train_step(128, dev, repeats, warmup, **other)
-            result[key].update(train_b128_samples_per_s=step["samples_per_s"],
-                               train_b128_flops_per_sample=step["flops_per_sample"],
-                               train_b128_flop_fraction=step["flops_per_sample"] * 128 / step["step"] / rate)
+            speed, flops = step["samples_per_s"], step["flops_per_sample"]
+        result[key].update(train_b128_samples_per_s=speed, train_b128_flops_per_sample=flops,
+                           train_b128_flop_fraction=flops * speed / rate)
     result["fast_paths"] = fast_paths(dev, 1 if quick else repeats, warmup, **model)
     if data:
         result.update(data_path_fresh_process(quick))
@@ -580,15 +615,18 @@ def format_report(result: dict[str, Any]) -> str:
     if result.get("train_b128_live_peak_mb") is not None:
         lines.append(f"live peak (held by tensors and torch, before the allocator's kept pages), train b128: "
                      f"{result['train_b128_live_peak_mb']:.0f} MB")
-    for key in ("recompute_gru_variant", "recompute_variant"):
+    for key in ("recompute_gru_variant", "recompute_variant", "low_memory_variant"):
         variant = result.get(key)
         if not variant:
             continue
-        switches = ", ".join(f"{k}={v}" for k, v in variant.items() if k.startswith("recompute_"))
+        settings = ("recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb")
+        switches = ", ".join(f"{k}={variant[k]}" for k in settings if k in variant)
         live = variant.get("train_b128_live_peak_mb")
-        speed = (f"{variant['train_b128_samples_per_s']:.1f} samples/s "
-                 f"({100 * variant['train_b128_flop_fraction']:.1f}% of the matmul rate), "
-                 if "train_b128_samples_per_s" in variant else "")
+        speed = ""
+        if variant.get("train_b128_samples_per_s") is not None:
+            where = "in its own processes " if "malloc_mmap_threshold_mb" in variant else ""
+            speed = (f"{variant['train_b128_samples_per_s']:.1f} samples/s {where}"
+                     f"({100 * variant['train_b128_flop_fraction']:.1f}% of the matmul rate), ")
         lines.append(f"with {switches}: train b128 {speed}peak memory {variant['train_b128_peak_mb']:.0f} MB "
                      f"({variant['train_b128_first_step_peak_mb']:.0f} MB after the first step"
                      + (f", live peak {live:.0f} MB)" if live is not None else ")"))

@@ -24,6 +24,7 @@ import yaml
 
 from ._atomic import atomic_write
 from ._config_tree import ConfigError, Dumper, build, leaf_paths, parse_value, plain, unknown_key
+from .allocator import MAX_MMAP_THRESHOLD_MB
 from .data.windows import WindowConfig
 from .model.config import ForecasterConfig
 
@@ -101,6 +102,11 @@ class TrainConfig:
         out_dir (str): folder of ``config.yaml``, ``last.pt``, ``best.pt``, ``metrics.csv``.
         find_unused_parameters (bool): DDP option, for models whose every parameter does not
             receive a gradient at every step (the reference model's all do).
+        malloc_mmap_threshold_mb (float | None): glibc only: from the start of training, malloc
+            maps every block of at least this many MB on its own, and a freed one leaves the
+            process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
+            for some speed. With ``model.recompute_gru`` and ``model.recompute_refiner``, 4 keeps
+            batch-128 training under 1 GB. None (default): the allocator is left alone.
     """
 
     epochs: int = 500
@@ -117,6 +123,7 @@ class TrainConfig:
     log_every: int = 10
     out_dir: str = "runs/default"
     find_unused_parameters: bool = False
+    malloc_mmap_threshold_mb: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "val_every", "log_every"):
@@ -130,6 +137,10 @@ class TrainConfig:
         _require(self.num_workers >= 0, "train.num_workers", ">= 0", self.num_workers)
         _require(self.seed >= 0, "train.seed", "a non-negative integer", self.seed)
         _require(self.device in DEVICES, "train.device", f"one of {DEVICES}", self.device)
+        threshold = self.malloc_mmap_threshold_mb
+        _require(threshold is None or (not isinstance(threshold, bool) and isinstance(threshold, (int, float))
+                                       and 0 < threshold <= MAX_MMAP_THRESHOLD_MB),
+                 "train.malloc_mmap_threshold_mb", f"a number in (0, {MAX_MMAP_THRESHOLD_MB:g}] or null", threshold)
 
 
 @dataclass

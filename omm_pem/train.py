@@ -22,6 +22,7 @@ losses as an uninterrupted one, bit for bit on the same machine and process coun
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ import torch
 from torch import nn
 from torch.utils.data import Subset
 
+from .allocator import map_large_blocks
 from .checkpoint import (
     CheckpointError,
     capture_rng_state,
@@ -59,7 +61,7 @@ __all__ = ["train", "TrainResult", "seed_everything", "RESUMABLE_KEYS"]
 
 #: Config keys a resumed run may change; any other difference from the checkpoint is an error.
 RESUMABLE_KEYS = ("train.epochs", "train.patience", "train.num_workers", "train.device", "train.log_every",
-                  "train.out_dir", "data.root", "eval")  # fmt: skip
+                  "train.out_dir", "train.malloc_mmap_threshold_mb", "data.root", "eval")  # fmt: skip
 
 
 @dataclass
@@ -127,6 +129,8 @@ class _Run:
 
     def __init__(self, config: ExperimentConfig, ctx: DistributedContext, resume: bool, progress: bool) -> None:
         tc, self.ctx, self.progress = config.train, ctx, progress
+        if tc.malloc_mmap_threshold_mb is not None and not map_large_blocks(tc.malloc_mmap_threshold_mb):
+            warnings.warn("train.malloc_mmap_threshold_mb: not applied, the C library is not glibc", stacklevel=3)
         self.out = Path(tc.out_dir)
         self.last, self.best = self.out / "last.pt", self.out / "best.pt"
         state = None

@@ -6,10 +6,12 @@ The timings themselves are never asserted: they are what the benchmark measures.
 from __future__ import annotations
 
 import json
+import subprocess
 
 import pytest
 
 from omm_pem import bench
+from omm_pem.allocator import glibc_malloc
 from omm_pem.cli import main
 
 TINY = dict(node_dim=8, hidden=8, head_hidden=8, refiner_hidden=8, refiner_width=8, bps_size=16, future=3)
@@ -38,23 +40,37 @@ def test_every_stable_key_is_reported(result):
                                          "batched_teacher_forcing",
                                          "bps_table_training_pass"}
     assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
-    lean = result["recompute_variant"]
+    # --quick: one lean configuration, its memory only (the full run also times each, and measures
+    # recompute_gru alone and both switches without the allocator setting)
+    lean = result["low_memory_variant"] if glibc_malloc() else result["recompute_variant"]
+    assert "recompute_gru_variant" not in result and "train_b128_samples_per_s" not in lean
     for runs in (result["train_b128_peak_mb_runs"], lean["train_b128_peak_mb_runs"]):
         for run in runs:  # the high-water mark after each training step
             assert len(run) == result["train_b128_peak_steps"] == 3 and min(run) > 0  # quick
     assert result["train_b128_peak_mb"] >= result["train_b128_first_step_peak_mb"] > 0
-    # --quick: both memory switches together, their memory only (the full run also times them, and
-    # measures recompute_gru alone)
-    assert "recompute_gru_variant" not in result and "train_b128_samples_per_s" not in lean
     assert lean["recompute_gru"] is True and lean["recompute_refiner"] is True
-    assert "recompute_gru=True, recompute_refiner=True" in bench.format_report(result)
+    allocator = ", malloc_mmap_threshold_mb=4.0" if glibc_malloc() else ""
+    settings = "recompute_gru=True, recompute_refiner=True" + allocator
+    assert settings in bench.format_report(result)
     # what the tensors held (glibc's malloc, read after every ATen call) lies below the resident peak,
     # which adds torch's own code and the allocator's kept pages
     assert 0 < result["train_b128_live_peak_mb"] < result["train_b128_peak_mb"]
     assert 0 < lean["train_b128_live_peak_mb"] < result["train_b128_live_peak_mb"]
+    assert result["train_b128_fresh_process_samples_per_s"] is None  # --quick: one process, the watched one
     assert "matmul rate" in bench.format_report(result)
     assert result["infer_b1_compiled_ms"] is None  # --quick does not compile (it takes minutes)
     assert "compiled inference: not measured" in bench.format_report(result)
+
+
+@pytest.mark.skipif(not glibc_malloc(), reason="the C library is not glibc")
+def test_fresh_processes_apply_the_allocator_setting_and_are_timed():
+    import torch
+
+    low = bench.train_memory(8, torch.device("cpu"), runs=2, steps=2, malloc_mmap_threshold_mb=4, **TINY)
+    assert low["train_b128_fresh_process_samples_per_s"] > 0  # the second process's second step
+    assert len(low["train_b128_peak_mb_runs"]) == 2 and low["train_b128_live_peak_mb"] > 0
+    with pytest.raises(subprocess.CalledProcessError):  # the setting is applied in each process, checked
+        bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, malloc_mmap_threshold_mb=64, **TINY)
 
 
 def test_recomputed_work_counts_once_in_the_useful_flops():
@@ -106,7 +122,9 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     for section in ("## Against the targets", "## Training", "## Memory", "## Inference", "## Fast paths",
                     "## Data path"):
         assert section in text
-    assert "| `recompute_gru=True`, `recompute_refiner=True` |" in text
+    lean_row = "| `recompute_gru=True`, `recompute_refiner=True`" + (
+        ", `train.malloc_mmap_threshold_mb=4` |" if glibc_malloc() else " |")
+    assert lean_row in text
     rows = page.targets(result)
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
     assert f"{result['infer_b1_ms']:.1f} ms" in text and "compiled" not in rows[0][1]  # --quick: not compiled

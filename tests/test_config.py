@@ -93,6 +93,9 @@ def test_unknown_keys_list_close_matches(key: str, close: str, tmp_path: Path) -
     ("train.device=tpu", "train.device"), ("model.use_modules=yes please", "model.use_modules"),
     ("data.source=kit", "data.source"), ("data.window.side=up", "side"), ("modules=omm+xyz", "modules"),
     ("train.lr", "key=value"), ("model=1", "unknown key"), ("data.train_takes=3", "data.train_takes"),
+    ("train.malloc_mmap_threshold_mb=0", "train.malloc_mmap_threshold_mb"),
+    ("train.malloc_mmap_threshold_mb=64", "train.malloc_mmap_threshold_mb"),
+    ("train.malloc_mmap_threshold_mb=true", "train.malloc_mmap_threshold_mb"),
 ])  # fmt: skip
 def test_bad_values_name_the_key(override: str, named: str) -> None:
     with pytest.raises(ConfigError) as info:

@@ -263,3 +263,17 @@ def test_checkpoint_from_before_a_config_key_resumes_and_loads(data_root: Path, 
     assert [row["epoch"] for row in resumed.history] == [1, 2]
     model, _, _ = load_checkpoint(last, config=config)
     assert model.config.pack_objects
+
+
+def test_allocator_setting_is_applied_and_resumable(data_root: Path, tmp_path: Path, monkeypatch) -> None:
+    calls: list[float] = []
+    monkeypatch.setattr("omm_pem.train.map_large_blocks", lambda mb: calls.append(mb) or False)  # as without glibc
+    config = _config(data_root, tmp_path / "run", "train.epochs=1", "train.malloc_mmap_threshold_mb=4")
+    with pytest.warns(UserWarning, match="train.malloc_mmap_threshold_mb: not applied"):
+        train(config, progress=False)
+    assert calls == [4]
+    # the setting changes no result, so a run resumes with another one
+    monkeypatch.setattr("omm_pem.train.map_large_blocks", lambda mb: calls.append(mb) or True)
+    again = train(_config(data_root, tmp_path / "run", "train.epochs=2", "train.malloc_mmap_threshold_mb=8"),
+                  resume=True, progress=False)
+    assert calls == [4, 8] and len(again.history) == 2

@@ -46,6 +46,8 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     mmm, tree = b["mmm_parse_mb_per_s"], b["elementtree_parse_mb_per_s"]
     b1, compiled = b["infer_b1_ms"], b.get("infer_b1_compiled_ms")
     b1_text = f"{b1:.1f} ms" if compiled is None else f"{b1:.1f} ms eager, {compiled:.1f} ms compiled"
+    low = b.get("low_memory_variant")
+    low_text = "" if low is None else f" ({low['train_b128_peak_mb']:.0f} MB with the low-memory setting, below)"
     return [
         ("inference, batch 1, reconstruction + 20-step forecast: at most 10 ms (the faster shipped path)",
          b1_text, f"authors: {AUTHORS['infer_b1_ms']:.0f} ms", min(b1, compiled or b1) <= 10.0),
@@ -55,7 +57,7 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
         ("plain heads (the release's work), batch 128: at least 3x the authors' samples/s",
          f"{plain:.1f} samples/s ({plain / authors:.2f}x)", f"authors: {authors:.0f} samples/s",
          plain >= 3 * authors),
-        ("peak memory of batch-128 training: at most 1 GB", f"{b['train_b128_peak_mb']:.0f} MB",
+        ("peak memory of batch-128 training: at most 1 GB", f"{b['train_b128_peak_mb']:.0f} MB" + low_text,
          f"authors: about {AUTHORS['train_b128_peak_mb']:.0f} MB", b["train_b128_peak_mb"] <= 1024),
         ("MMM parsing at least 2x a plain ElementTree parse", f"{mmm:.1f} against {tree:.1f} MB/s "
          f"({mmm / tree:.1f}x)", "", mmm >= 2 * tree),
@@ -63,6 +65,15 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
 
 
 DEFAULT_MODEL = "the defaults: the paper's model at KIT MoCap sizes"
+VARIANTS = ("recompute_gru_variant", "recompute_variant", "low_memory_variant")
+
+
+def _settings(variant: dict) -> str:
+    """A variant's settings as they are written in a config: the model's switches, the trainer's allocator."""
+    parts = [f"`{k}={variant[k]}`" for k in ("recompute_gru", "recompute_refiner") if k in variant]
+    if "malloc_mmap_threshold_mb" in variant:
+        parts.append(f"`train.malloc_mmap_threshold_mb={variant['malloc_mmap_threshold_mb']:g}`")
+    return ", ".join(parts)
 
 
 def render_page(b: dict, notes: str | None = None) -> str:
@@ -112,21 +123,22 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "tensors and torch's other allocations held at any moment (glibc's `mallinfo2`, read after every "
               "ATen call, in the first of those processes): the difference is mostly freed memory that "
               "the allocator keeps resident. The switches trade time for memory; the FLOPs counted are the "
-              "useful ones (what is recomputed counts once).", "",
+              "useful ones (what is recomputed counts once). The low-memory setting adds "
+              "`train.malloc_mmap_threshold_mb=4` (glibc's malloc maps every block of at least 4 MB on its "
+              "own and returns it when freed); it holds for a whole process, so its speed is that of the "
+              "steps after the first in those fresh processes (the last column, for every row).", "",
               "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
-              "| live peak |", "|---|---|---|---|---|---|"]  # fmt: skip
-    configs = [("defaults", b)] + [
-        (", ".join(f"`{k}={v}`" for k, v in b[key].items() if k.startswith("recompute_")), b[key])
-        for key in ("recompute_gru_variant", "recompute_variant") if key in b
-    ]
+              "| live peak | samples/s in the fresh processes |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    configs = [("defaults", b)] + [(_settings(b[key]), b[key]) for key in VARIANTS if key in b]
     for name, v in configs:
         fraction, speed = v.get("train_b128_flop_fraction"), v.get("train_b128_samples_per_s")
-        live = v.get("train_b128_live_peak_mb")
+        live, fresh = v.get("train_b128_live_peak_mb"), v.get("train_b128_fresh_process_samples_per_s")
         lines.append(f"| {name} | {'' if speed is None else f'{speed:.1f}'} | "
                      f"{'' if fraction is None else f'{100 * fraction:.1f} %'} | {v['train_b128_peak_mb']:.0f} MB "
                      f"({', '.join(f'{max(r):.0f}' for r in v.get('train_b128_peak_mb_runs', []))}) | "
                      f"{v.get('train_b128_first_step_peak_mb', v['train_b128_peak_mb']):.0f} MB | "
-                     f"{'' if live is None else f'{live:.0f} MB'} |")  # fmt: skip
+                     f"{'' if live is None else f'{live:.0f} MB'} | "
+                     f"{'' if fresh is None else f'{fresh:.1f}'} |")  # fmt: skip
     lines += ["", "## Inference", "", "| batch | time | samples/s | MFLOP/sample |", "|---|---|---|---|",
               f"| 1 | {b['infer_b1_ms']:.1f} ms | {1e3 / b['infer_b1_ms']:.1f} | |",
               f"| 128 | {128 / b['infer_b128_samples_per_s'] * 1e3:.0f} ms | {b['infer_b128_samples_per_s']:.0f} | "
