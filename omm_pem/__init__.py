@@ -1,5 +1,6 @@
 """omm-pem: the Object Motion Module and the Pose Ensemble Module as plug-in components."""
 
+from .allocator import map_large_blocks
 from .bps import BasisPointSet
 from .checkpoint import load_checkpoint
 from .config import ExperimentConfig, preset
@@ -41,6 +42,7 @@ __all__ = [
     "preset",
     "build_model",
     "load_checkpoint",
+    "map_large_blocks",
     "Batch",
     "validate_batch",
     "BasisPointSet",

@@ -25,7 +25,7 @@ import ctypes.util
 import math
 import sys
 
-__all__ = ["map_large_blocks", "glibc_malloc", "MAX_MMAP_THRESHOLD_MB"]
+__all__ = ["map_large_blocks", "glibc_malloc", "valid_threshold_mb", "MAX_MMAP_THRESHOLD_MB"]
 
 #: glibc's largest mmap threshold on 64-bit systems (``DEFAULT_MMAP_THRESHOLD_MAX``, 32 MiB).
 MAX_MMAP_THRESHOLD_MB = 32.0
@@ -47,14 +47,18 @@ def map_large_blocks(threshold_mb: float) -> bool:
     Raises:
         ValueError: ``threshold_mb`` is not a number in (0, 32].
     """
-    if isinstance(threshold_mb, bool) or not isinstance(threshold_mb, (int, float)) or not (
-        math.isfinite(threshold_mb) and 0 < threshold_mb <= MAX_MMAP_THRESHOLD_MB
-    ):
+    if not valid_threshold_mb(threshold_mb):
         raise ValueError(f"threshold_mb: expected a number in (0, {MAX_MMAP_THRESHOLD_MB:g}] MB, got {threshold_mb!r}")
     mallopt = _glibc_mallopt()
     if mallopt is None:
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, int(threshold_mb * 2**20)))
+
+
+def valid_threshold_mb(value) -> bool:
+    """Whether ``value`` is a threshold :func:`map_large_blocks` takes: a number in (0, 32] MB."""
+    return (not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+            and 0 < value <= MAX_MMAP_THRESHOLD_MB)
 
 
 def glibc_malloc() -> bool:

@@ -24,7 +24,7 @@ import yaml
 
 from ._atomic import atomic_write
 from ._config_tree import ConfigError, Dumper, build, leaf_paths, parse_value, plain, unknown_key
-from .allocator import MAX_MMAP_THRESHOLD_MB
+from .allocator import MAX_MMAP_THRESHOLD_MB, valid_threshold_mb
 from .data.windows import WindowConfig
 from .model.config import ForecasterConfig
 
@@ -138,8 +138,7 @@ class TrainConfig:
         _require(self.seed >= 0, "train.seed", "a non-negative integer", self.seed)
         _require(self.device in DEVICES, "train.device", f"one of {DEVICES}", self.device)
         threshold = self.malloc_mmap_threshold_mb
-        _require(threshold is None or (not isinstance(threshold, bool) and isinstance(threshold, (int, float))
-                                       and 0 < threshold <= MAX_MMAP_THRESHOLD_MB),
+        _require(threshold is None or valid_threshold_mb(threshold),
                  "train.malloc_mmap_threshold_mb", f"a number in (0, {MAX_MMAP_THRESHOLD_MB:g}] or null", threshold)
 
 
