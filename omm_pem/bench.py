@@ -220,7 +220,7 @@ def compiled_inference(batch_size: int, device: torch.device, repeats: int, warm
 def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dict[str, dict[str, float]]:
     """Each fast path against the plain path it replaces, on the same inputs, in this run."""
     from .grabnet import GrabNetRefiner
-    from .graph_gru import GraphGRU
+    from .graph_gru import GraphGRU, edge_messages
     from .model import ForecasterConfig
 
     out: dict[str, dict[str, float]] = {}
@@ -245,6 +245,14 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
         fast = _median_time(lambda: gru.messages(v, mask), device, repeats, warmup)
         slow = _median_time(lambda: ref.messages(v, mask), device, repeats, warmup)
         out["dense_message_passing"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+    x, seed = v.clone().requires_grad_(True), torch.randn(B, T, E, 2 * C, device=device)
+
+    def messages_and_gradient(written: bool) -> Callable[[], Any]:  # as F_dec's teacher-forced training pass
+        return lambda: torch.autograd.grad(edge_messages(x, mask.view(B, 1, E), written_backward=written), x, seed)
+
+    fast = _median_time(messages_and_gradient(True), device, repeats, warmup)
+    slow = _median_time(messages_and_gradient(False), device, repeats, warmup)
+    out["messages_written_backward"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
 
     model, batch = _model_and_batch(128, device, **config)
     model.eval()

@@ -11,10 +11,11 @@ Eq. 1 prints the pair as ``[v_{j'}, v_j − v_{j'}]``; as in the authors' code, 
 form of eq. 9 for both stages. With the identity edge function the max decomposes exactly:
 ``max_j' [v_j, v_j' − v_j] = [v_j, (max_{j' ≠ j} v_j') − v_j]`` (subtracting v_j is monotone, so
 the rounding agrees too). The ``"dense"`` path computes it from the largest and second-largest
-value per channel, O(N) per graph; the ``"pyg"`` path runs PyG's ``EdgeConv`` over an edge list and
-is the reference that the dense path is tested against. As with PyG's empty max, a node without
-neighbours (a scene with a single real entity) receives a zero message; padded slots send nothing and
-output zeros.
+value per channel, O(N) per graph, and in training runs a backward pass written out for it that
+keeps only the nodes of those two values (:func:`edge_messages`); the ``"pyg"`` path runs PyG's
+``EdgeConv`` over an edge list and is the reference that the dense path is tested against. As with
+PyG's empty max, a node without neighbours (a scene with a single real entity) receives a zero
+message; padded slots send nothing and output zeros.
 
 Messages at step t depend only on the encodings of step t, so :meth:`GraphGRU.encode` passes the
 messages of a whole window in one call and runs the GRU once; :meth:`GraphGRU.step` advances one
@@ -55,26 +56,69 @@ def complete_graph_edge_index(node_mask: torch.Tensor) -> torch.Tensor:
     return torch.stack([b * E + source, b * E + target])
 
 
-def edge_messages(v: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
+def edge_messages(v: torch.Tensor, node_mask: torch.Tensor, written_backward: bool = True) -> torch.Tensor:
     """Dense EdgeConv with identity edge function and max aggregation on complete graphs.
 
     Args:
         v (Tensor): node encodings, (..., E, C).
         node_mask (Tensor): (..., E) bool, broadcastable against ``v``'s leading shape.
+        written_backward (bool): where a gradient is needed, use the backward pass written out for
+            this function (:class:`_EdgeMessages`), which keeps two indices per channel for it,
+            instead of autograd's pass through the masking, the two maxima and the concatenation
+            (the reference it is tested against). The outputs are the same bit for bit. Default True.
 
     Returns:
         Tensor: ``[v_j, max_{j' ≠ j} v_j' − v_j]`` per node, (..., E, 2C); zeros on padded nodes and
         on nodes without neighbours, as PyG's empty max aggregation gives.
     """
+    if written_backward and v.requires_grad and torch.is_grad_enabled() and not torch.compiler.is_compiling():
+        return _EdgeMessages.apply(v, node_mask)
+    return _edge_messages(v, node_mask)[0]
+
+
+def _edge_messages(v: torch.Tensor, node_mask: torch.Tensor):
+    """The messages (..., E, 2C), the nodes of the largest and second-largest value per channel
+    (..., 1, C) and the nodes that receive a message (..., E, 1)."""
     mask = node_mask.unsqueeze(-1)  # (..., E, 1)
     neg = torch.finfo(v.dtype).min
     masked = torch.where(mask, v, neg)
-    top1, arg = masked.max(dim=-2, keepdim=True)  # (..., 1, C)
-    top2 = masked.scatter(-2, arg, neg).amax(dim=-2, keepdim=True)  # second largest
+    top1, arg1 = masked.max(dim=-2, keepdim=True)  # (..., 1, C)
+    top2, arg2 = masked.scatter(-2, arg1, neg).max(dim=-2, keepdim=True)  # the second largest
     nodes = torch.arange(v.shape[-2], device=v.device).view(-1, 1)  # (E, 1)
-    others = torch.where(nodes == arg, top2, top1)  # (..., E, C): max over j' != j
+    others = torch.where(nodes == arg1, top2, top1)  # (..., E, C): max over j' != j
     has_neighbour = mask & (node_mask.sum(-1, keepdim=True) >= 2).unsqueeze(-1)
-    return torch.where(has_neighbour, torch.cat([v, others - v], dim=-1), 0.0)
+    return torch.where(has_neighbour, torch.cat([v, others - v], dim=-1), 0.0), arg1, arg2, has_neighbour
+
+
+class _EdgeMessages(torch.autograd.Function):
+    r""":func:`edge_messages` with its backward pass written out. With ``g = [g^v, g^o]`` the
+    gradient of the messages (zero where a node receives none) and a₁, a₂ the nodes of the largest
+    and second-largest value of a channel (at most one node each, as ``max`` picks them),
+
+    .. math::
+        \partial v_j = g^v_j - g^o_j + [j = a_1] \sum_{j' \ne a_1} g^o_{j'} + [j = a_2]\, g^o_{a_1}
+
+    since every node but a₁ reads its "others" maximum from a₁, and a₁ reads it from a₂. Only a₁,
+    a₂ (..., 1, C) and the receiving nodes (..., E, 1) are kept for it.
+    """
+
+    @staticmethod
+    def forward(ctx, v: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
+        out, arg1, arg2, has_neighbour = _edge_messages(v, node_mask)
+        ctx.save_for_backward(arg1, arg2, has_neighbour)
+        ctx.shape = v.shape
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        arg1, arg2, has_neighbour = ctx.saved_tensors
+        grad = torch.where(has_neighbour, grad, 0.0)
+        C = grad.shape[-1] // 2
+        g_own, g_others = grad[..., :C], grad[..., C:]
+        at_top = g_others.gather(-2, arg1)  # what a₁ itself read from a₂
+        from_top = g_others.sum(-2, keepdim=True) - at_top  # what the other nodes read from a₁
+        dv = (g_own - g_others).scatter_add(-2, arg1, from_top).scatter_add(-2, arg2, at_top)
+        return dv.sum_to_size(ctx.shape), None  # over the leading dimensions node_mask broadcast
 
 
 class GraphGRU(nn.Module):

@@ -35,7 +35,7 @@ def test_every_stable_key_is_reported(result):
     assert result["train_b128_forward_ms"] + result["train_b128_backward_ms"] < result["train_b128_step_ms"] + 1e-9
     assert 0 < result["train_b128_flop_fraction"] < 2
     assert result["plain_heads_train_b128_flops_per_sample"] < result["train_b128_flops_per_sample"]
-    assert set(result["fast_paths"]) == {"whole_window_encoding", "dense_message_passing",
+    assert set(result["fast_paths"]) == {"whole_window_encoding", "dense_message_passing", "messages_written_backward",
                                          "refiner_selected_only_eval", "refiner_folded_eval_b1",
                                          "batched_teacher_forcing",
                                          "bps_table_training_pass"}

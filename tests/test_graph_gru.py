@@ -7,7 +7,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from omm_pem import GraphGRU, complete_graph_edge_index
+from omm_pem import GraphGRU, complete_graph_edge_index, edge_messages
 
 
 @st.composite
@@ -36,6 +36,34 @@ def test_dense_messages_equal_pyg_edgeconv(data):
     b, hb = pyg.encode(v, mask)
     torch.testing.assert_close(a, b, rtol=0, atol=0)
     torch.testing.assert_close(ha, hb, rtol=0, atol=0)
+
+
+@given(graphs(), st.booleans())
+def test_written_backward_of_the_messages_equals_autograds(data, broadcast):
+    """The messages' written-out backward pass gives autograd's gradient (to rounding; it sums in
+    another order) and the same messages bit for bit; padded nodes and lone nodes get no gradient
+    from the messages they do not receive."""
+    v, mask = data
+    node_mask = mask[:, None] if broadcast else mask[:, None].expand(v.shape[:-1])  # as GraphGRU passes it
+    x, y = v.clone().requires_grad_(True), v.clone().requires_grad_(True)
+    a = edge_messages(x, node_mask, written_backward=False)
+    b = edge_messages(y, node_mask)
+    assert torch.equal(a, b) and b.grad_fn.name() == "_EdgeMessagesBackward"
+    seed = torch.randn(a.shape, generator=torch.Generator().manual_seed(3))
+    (a * seed).sum().backward()
+    (b * seed).sum().backward()
+    torch.testing.assert_close(y.grad, x.grad, rtol=1e-5, atol=1e-5)
+    lone = mask.sum(-1) < 2  # graphs with one real node: nobody sends or receives
+    assert not y.grad[lone].any() and not y.grad.transpose(1, 2)[~mask].any()
+
+
+def test_written_backward_is_used_only_for_gradients():
+    v = torch.randn(2, 3, 4, 5, requires_grad=True)
+    mask = torch.tensor([[True, True, False, True], [True, False, False, True]])[:, None]
+    assert edge_messages(v, mask).grad_fn.name() == "_EdgeMessagesBackward"
+    assert edge_messages(v, mask, written_backward=False).grad_fn.name() != "_EdgeMessagesBackward"
+    with torch.no_grad():
+        assert edge_messages(v, mask).grad_fn is None
 
 
 @given(graphs(), st.booleans())

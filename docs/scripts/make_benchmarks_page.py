@@ -27,6 +27,9 @@ FAST_PATHS = {
     "whole_window_encoding": "whole-window encoding (messages of all T steps in one call, one GRU call) "
                              "against stepping the GRU one step at a time",
     "dense_message_passing": "dense masked max over the complete graph against PyG's `EdgeConv` on an edge list",
+    "messages_written_backward": "the dense messages' backward pass written out (two indices per channel "
+                                 "kept) against autograd's through them (forward and backward, F_dec's "
+                                 "teacher-forced window, batch 128)",
     "refiner_selected_only_eval": "evaluation with Φ for the selected object only against Φ for every "
                                   "(side, object) pair (whole model, batch 128)",
     "refiner_folded_eval_b1": "evaluation with Φ's BatchNorms folded into its products (fc1 and skip stacked) "
