@@ -72,7 +72,7 @@ def edge_messages(v: torch.Tensor, node_mask: torch.Tensor, written_backward: bo
         on nodes without neighbours, as PyG's empty max aggregation gives.
     """
     if written_backward and v.requires_grad and torch.is_grad_enabled() and not torch.compiler.is_compiling():
-        return _EdgeMessages.apply(v, node_mask)
+        return _EdgeMessages.apply(v, node_mask)[0]
     return _edge_messages(v, node_mask)[0]
 
 
@@ -102,15 +102,21 @@ class _EdgeMessages(torch.autograd.Function):
     a₂ (..., 1, C) and the receiving nodes (..., E, 1) are kept for it.
     """
 
-    @staticmethod
-    def forward(ctx, v: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
-        out, arg1, arg2, has_neighbour = _edge_messages(v, node_mask)
-        ctx.save_for_backward(arg1, arg2, has_neighbour)
-        ctx.shape = v.shape
-        return out
+    generate_vmap_rule = True  # forward and backward are plain tensor code: torch.func may transform them
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):
+    def forward(v: torch.Tensor, node_mask: torch.Tensor):
+        return _edge_messages(v, node_mask)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:  # separate from forward, as torch.func needs
+        _, arg1, arg2, has_neighbour = output
+        ctx.mark_non_differentiable(arg1, arg2, has_neighbour)
+        ctx.save_for_backward(arg1, arg2, has_neighbour)
+        ctx.shape = inputs[0].shape
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor, *_):  # no gradient flows through the indices and the mask
         arg1, arg2, has_neighbour = ctx.saved_tensors
         grad = torch.where(has_neighbour, grad, 0.0)
         C = grad.shape[-1] // 2

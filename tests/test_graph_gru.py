@@ -66,6 +66,20 @@ def test_written_backward_is_used_only_for_gradients():
         assert edge_messages(v, mask).grad_fn is None
 
 
+def test_written_backward_works_under_torch_func():
+    """torch.func.grad and vmap (per-sample gradients) go through the written backward pass too."""
+    v = torch.randn(2, 3, 4, 5)
+    mask = torch.tensor([[True, True, False, True], [True, False, False, True]])[:, None]
+
+    def loss(x, m, written=True):
+        return edge_messages(x, m, written_backward=written).square().sum()
+
+    per_sample = torch.func.vmap(torch.func.grad(loss))(v, mask)
+    reference = torch.stack([torch.func.grad(loss)(x, m, False) for x, m in zip(v, mask, strict=True)])
+    torch.testing.assert_close(per_sample, reference)
+    torch.testing.assert_close(torch.func.grad(loss)(v, mask), reference)
+
+
 @given(graphs(), st.booleans())
 def test_whole_window_encoding_equals_stepping(data, packed):
     """encode over the window equals stepping one step at a time, on every slot or on the real
