@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import math
 import sys
 
@@ -49,10 +50,10 @@ def map_large_blocks(threshold_mb: float) -> bool:
     """
     if not valid_threshold_mb(threshold_mb):
         raise ValueError(f"threshold_mb: expected a number in (0, {MAX_MMAP_THRESHOLD_MB:g}] MB, got {threshold_mb!r}")
-    mallopt = _glibc_mallopt()
-    if mallopt is None:
+    libc = _glibc()
+    if libc is None:
         return False
-    return bool(mallopt(_M_MMAP_THRESHOLD, int(threshold_mb * 2**20)))
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, int(threshold_mb * 2**20)))
 
 
 def valid_threshold_mb(value) -> bool:
@@ -63,11 +64,12 @@ def valid_threshold_mb(value) -> bool:
 
 def glibc_malloc() -> bool:
     """True when this process's malloc is glibc's, where :func:`map_large_blocks` takes effect."""
-    return _glibc_mallopt() is not None
+    return _glibc() is not None
 
 
-def _glibc_mallopt():
-    """glibc's ``mallopt``, or None with another C library."""
+@functools.cache
+def _glibc() -> ctypes.CDLL | None:
+    """This process's C library where it is glibc (with ``mallopt``), else None."""
     if not sys.platform.startswith("linux"):
         return None
     try:
@@ -76,6 +78,5 @@ def _glibc_mallopt():
         return None
     if not (hasattr(libc, "gnu_get_libc_version") and hasattr(libc, "mallopt")):  # glibc's own
         return None
-    mallopt = libc.mallopt
-    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return mallopt
+    libc.mallopt.argtypes, libc.mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return libc

@@ -409,18 +409,18 @@ class _MallocHighWater(TorchDispatchMode):
 def _mallinfo2() -> Callable[[], int] | None:
     """A function returning malloc's bytes in use (glibc 2.33 or later), or None."""
     import ctypes
-    import ctypes.util
+
+    from .allocator import _glibc
 
     class Info(ctypes.Structure):
         _fields_ = [(name, ctypes.c_size_t) for name in
                     ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
                      "fordblks", "keepcost")]
 
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallinfo2 = libc.mallinfo2
-    except (OSError, AttributeError):
+    libc = _glibc()
+    if libc is None or not hasattr(libc, "mallinfo2"):  # glibc before 2.33
         return None
+    mallinfo2 = libc.mallinfo2
     mallinfo2.restype = Info
 
     def read() -> int:
