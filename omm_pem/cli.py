@@ -91,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     _checkpoint_arg(p)
     p.add_argument("--split", choices=("val", "test"), default="val", help="which split (default val)")
     p.add_argument("--rows", nargs="+", metavar="ROW",
-                   help="result rows, e.g. ours 'w/ GT' (default eval.rows); 'w/ GT' uses ground-truth labels")
+                   help="result rows, e.g. ours 'w/ GT' (default eval.rows); 'w/ GT' and 'ROW w/ GT' (e.g. "
+                        "'mtgcn+omm+pem w/ GT') use ground-truth labels")
     p.add_argument("--out", metavar="DIR", help="folder for the results (default: the checkpoint's folder)")
     p.add_argument("--merge", action="store_true", help="add the rows to an existing results.json in --out")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda (default auto)")

@@ -108,7 +108,8 @@ def evaluate(args: argparse.Namespace) -> int:
     skeleton = split.prepared[0].skeleton
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     results = run_evaluation(model, loader, rows=rows, skeleton=skeleton, units=config.eval.units, device=device,
-                             visible_object=config.eval.visible_object, progress=sys.stderr.isatty())  # fmt: skip
+                             visible_object=config.eval.visible_object, three_way=config.eval.three_way,
+                             progress=sys.stderr.isatty())  # fmt: skip
     out = Path(args.out) if args.out else _run_folder(args.checkpoint)
     written = write_results(results, out, config=config, merge=args.merge)
     print(results_table(written["markdown"]))

@@ -149,18 +149,22 @@ class EvalConfig:
     Attributes:
         batch_size (int): windows per batch. rows (tuple[str, ...]): result rows to compute.
         visible_object (str): ``"exclude"`` or ``"contact"`` (``metrics.md``).
+        three_way (bool): also split the distractors into sampled distractors and task objects not
+            in contact (``distractor_sampled``, ``distractor_task``; ``metrics.md``).
         units (str): ``"mm"`` (KIT MoCap, synthetic) or ``"cm"`` (KIT RGBD).
     """
 
     batch_size: int = 64
     rows: tuple[str, ...] = ("ours",)
     visible_object: str = "exclude"
+    three_way: bool = False
     units: str = "mm"
 
     def __post_init__(self) -> None:
         _require(self.batch_size >= 1, "eval.batch_size", "a positive integer", self.batch_size)
         _require(self.visible_object in ("exclude", "contact"), "eval.visible_object",
                  "'exclude' or 'contact'", self.visible_object)  # fmt: skip
+        _require(isinstance(self.three_way, bool), "eval.three_way", "true or false", self.three_way)
         _require(self.units in ("mm", "cm"), "eval.units", "'mm' or 'cm'", self.units)
 
 

@@ -4,7 +4,8 @@ Every window enters twice, once per masked arm (the loader yields both sides). F
 model is called twice per batch: ``model(batch)`` gives −1:0 (its reconstruction against the true
 past) and 0:2 (its forecast from that reconstruction); ``model(batch, past="ground_truth")`` gives
 0:2*.
-The row ``"w/ GT"`` drives OMM and PEM by the ground-truth labels (``ground_truth_labels=True``).
+The row ``"w/ GT"`` drives OMM and PEM by the ground-truth labels (``ground_truth_labels=True``),
+and ``"<row> w/ GT"`` does so for another row's model (an adapted backbone, for instance).
 Results are written as ``results.json`` (machine-readable), ``results.md`` (Table 1's layout) and
 ``results.csv``, each atomically.
 """
@@ -34,19 +35,38 @@ from .model.output import ForecastOutput
 from .skeleton import Skeleton
 
 __all__ = ["Results", "evaluate", "write_results", "load_results", "render_results_markdown",
-           "render_results_csv", "GROUND_TRUTH_LABEL_ROWS", "ROW_TITLES"]  # fmt: skip
+           "render_results_csv", "GROUND_TRUTH_LABEL_ROWS", "GROUND_TRUTH_SUFFIX", "ROW_TITLES",
+           "uses_ground_truth_labels"]  # fmt: skip
 
-#: Rows evaluated with ``ground_truth_labels=True`` (the paper's "w/ GT" ablation).
+#: Rows evaluated with ``ground_truth_labels=True`` (the paper's "w/ GT" ablation, ours so driven).
 GROUND_TRUTH_LABEL_ROWS = frozenset({"w/ GT"})
+#: ``"<row> w/ GT"`` is the model of ``<row>`` driven by the ground-truth labels, e.g.
+#: ``"mtgcn+omm+pem w/ GT"`` (:func:`uses_ground_truth_labels`).
+GROUND_TRUTH_SUFFIX = " w/ GT"
 #: Display names, in the order of the paper's tables; other rows follow in the order added.
 ROW_TITLES: dict[str, str] = {
     "mtgcn": "MTGCN", "cahmp": "CAHMP", "mod": "Mod", "ours": "Ours",
     "w/o OMM+PEM": "w/o OMM + PEM", "w/ GT": "w/ GT", "mtgcn+omm+pem": "MTGCN + OMM + PEM",
     "cahmp+omm+pem": "CAHMP + OMM + PEM", "mod+omm+pem": "Mod + OMM + PEM",
+    "mtgcn+omm+pem w/ GT": "MTGCN + OMM + PEM w/ GT", "cahmp+omm+pem w/ GT": "CAHMP + OMM + PEM w/ GT",
+    "mod+omm+pem w/ GT": "Mod + OMM + PEM w/ GT",
 }  # fmt: skip
 _FORMAT = "omm-pem-results/1"
 _KEYS = ("human", "human_arm", "distractor", "contact", "overall", "accuracy",
          "distractor_sampled", "distractor_task")  # fmt: skip
+
+
+def uses_ground_truth_labels(row: str) -> bool:
+    """Whether ``row`` runs with the ground-truth motion and contact labels: ``"w/ GT"`` (ours) and
+    every ``"<row> w/ GT"`` (that row's model), e.g. ``"mod+omm+pem w/ GT"``."""
+    return row in GROUND_TRUTH_LABEL_ROWS or (row.endswith(GROUND_TRUTH_SUFFIX) and len(row) > len(GROUND_TRUTH_SUFFIX))
+
+
+def _labelled_row(row: str) -> str | None:
+    """The row whose model a ground-truth-label row runs: ``"ours"`` for ``"w/ GT"``."""
+    if row in GROUND_TRUTH_LABEL_ROWS:
+        return "ours"
+    return row[: -len(GROUND_TRUTH_SUFFIX)] if uses_ground_truth_labels(row) else None
 
 
 def _row_order(names: Iterable[str]) -> list[str]:
@@ -125,8 +145,9 @@ def _row_models(model: nn.Module | Mapping[str, nn.Module], rows: tuple[str, ...
         return {row: model for row in rows}
     models = {}
     for row in rows:
-        # "w/ GT" is the trained model run with ground-truth labels unless given its own weights
-        chosen = model.get(row, model.get("ours") if row in GROUND_TRUTH_LABEL_ROWS else None)
+        # "w/ GT" is ours, "<row> w/ GT" is <row>, run with ground-truth labels unless given its own weights
+        base = _labelled_row(row)
+        chosen = model.get(row, model.get(base) if base is not None else None)
         if chosen is None:
             raise ValueError(f"model: no module for row {row!r}; got modules for {sorted(model)}")
         models[row] = chosen
@@ -159,9 +180,10 @@ def evaluate(
     Args:
         model (nn.Module | Mapping[str, nn.Module]): called as ``model(batch, *, past,
             ground_truth_labels) -> ForecastOutput``; one module for every row, or one per row
-            (``"w/ GT"`` falls back to ``"ours"``).
+            (``"w/ GT"`` falls back to ``"ours"``, ``"<row> w/ GT"`` to ``"<row>"``).
         loader_or_batches (Iterable[Batch]): windows with side left and side right.
-        rows (tuple[str, ...]): row names; ``"w/ GT"`` runs with ground-truth labels.
+        rows (tuple[str, ...]): row names; ``"w/ GT"`` and ``"<row> w/ GT"`` run with ground-truth
+            labels (:func:`uses_ground_truth_labels`).
         skeleton (Skeleton | None): gives the arm joints of ``human_arm``.
         units (str): ``"mm"`` (KIT MoCap, synthetic) or ``"cm"`` (KIT RGBD).
         device (torch.device | str | None): where to run; by default the first model's device.
@@ -199,7 +221,7 @@ def evaluate(
                 batch = batch.to(device)
                 sides += torch.bincount(batch.side.cpu(), minlength=2)[:2]
                 for row, m in models.items():
-                    labels = row in GROUND_TRUTH_LABEL_ROWS
+                    labels = uses_ground_truth_labels(row)
                     if RECONSTRUCTION in columns or "0:2" in columns:
                         out = _forward(m, batch, "reconstruction", labels)
                         for column in (c for c in (RECONSTRUCTION, "0:2") if c in columns):

@@ -158,7 +158,7 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     parameters = {row: sum(p.numel() for p in m.parameters()) for row, m in models.items()}
     loader = make_loader(splits.val, base.eval.batch_size)
     results = evaluate(models, loader, rows=ROWS, skeleton=skeleton, units=base.eval.units,
-                       visible_object=base.eval.visible_object, device=dev,
+                       visible_object=base.eval.visible_object, three_way=base.eval.three_way, device=dev,
                        progress=progress and sys.stderr.isatty())  # fmt: skip
     timings["evaluate_s"] = time.perf_counter() - tick
 

@@ -99,6 +99,21 @@ def test_evaluate_writes_the_table(workspace, tmp_path, capsys):
     assert data["windows"]["ours"]["left"] == data["windows"]["ours"]["right"] > 0
 
 
+def test_evaluate_splits_the_distractors_and_runs_a_backbone_row_with_labels(workspace, tmp_path, capsys):
+    code, out, _ = run(capsys, "evaluate", workspace / "run", "--rows", "mine", "mine w/ GT",
+                       "--set", "eval.three_way=true", "--out", tmp_path)  # fmt: skip
+    assert code == 0 and "| mine w/ GT |" in out
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["protocol"]["three_way"] is True
+    assert data["rows"]["mine w/ GT"]["0:2"]["accuracy"] == 100.0
+    assert data["rows"]["mine"]["0:2"]["accuracy"] < 100.0
+    for column in data["rows"]["mine"].values():  # the two parts pool to the distractor mean
+        parts = [(column[f"distractor_{k}"] or 0.0, column[f"distractor_{k}_count"]) for k in ("sampled", "task")]
+        assert sum(n for _, n in parts) == column["distractor_count"] > 0
+        pooled = sum(m * n for m, n in parts) / column["distractor_count"]
+        assert pooled == pytest.approx(column["distractor"], rel=1e-5)
+
+
 def test_forecast_from_a_recording_and_from_a_saved_window(workspace, tmp_path, capsys):
     recording = workspace / "data" / "Cut" / "subject_0" / "take_2.npz"
     code, out, _ = run(capsys, "forecast", workspace / "run", "--recording", recording, "--start", "1.0",

@@ -11,7 +11,14 @@ import torch
 from torch import nn
 
 from omm_pem.data.batch import Batch
-from omm_pem.evaluate import Results, evaluate, load_results, render_results_markdown, write_results
+from omm_pem.evaluate import (
+    Results,
+    evaluate,
+    load_results,
+    render_results_markdown,
+    uses_ground_truth_labels,
+    write_results,
+)
 from omm_pem.metrics import COLUMNS
 from omm_pem.model.output import ForecastOutput, StageOutput
 from omm_pem.skeleton import Skeleton
@@ -156,6 +163,20 @@ def test_rows_from_a_mapping_and_missing_rows():
     assert results.rows["w/o OMM+PEM"]["0:2"]["accuracy"] is None
     with pytest.raises(ValueError, match="mtgcn"):
         run({"ours": ours}, rows=("mtgcn",))
+
+
+def test_a_row_with_the_ground_truth_suffix_runs_that_rows_model_with_labels():
+    ours, backbone = FakeForecaster(), FakeForecaster()
+    results, _ = run({"ours": ours, "mtgcn+omm+pem": backbone},
+                     rows=("ours", "mtgcn+omm+pem", "mtgcn+omm+pem w/ GT"))  # fmt: skip
+    assert {c["labels"] for c in ours.calls} == {False}  # ours is not the suffixed row's model
+    assert {c["labels"] for c in backbone.calls} == {False, True}
+    assert results.rows["mtgcn+omm+pem"]["0:2"]["accuracy"] == 50.0
+    assert results.rows["mtgcn+omm+pem w/ GT"]["0:2"]["accuracy"] == 100.0
+    assert uses_ground_truth_labels("w/ GT") and uses_ground_truth_labels("mod+omm+pem w/ GT")
+    assert not uses_ground_truth_labels("mod+omm+pem") and not uses_ground_truth_labels(" w/ GT")
+    with pytest.raises(ValueError, match="'cahmp w/ GT'"):  # no model for cahmp, nor for the row itself
+        run({"ours": ours}, rows=("cahmp w/ GT",))
 
 
 def test_one_sided_loader_warns():

@@ -153,3 +153,28 @@ def test_results_page_backbone_claims_and_order():
     order = page.backbone_order(rows)
     assert order[2].startswith("| -1:0 | MTGCN (50.0) < CAHMP (60.0) < Mod (70.0) | CAHMP (20.0) < Mod (25.0)")
     assert page.backbone_order({"mtgcn": rows["mtgcn"]}) == []
+
+
+def test_results_page_distractor_floor():
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "docs" / "scripts" / "make_results_page.py"
+    spec = importlib.util.spec_from_file_location("make_results_page", script)
+    page = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(page)
+
+    def row(distractor, sampled=None):
+        extra = {} if sampled is None else {"distractor_sampled": sampled, "distractor_task": 2 * distractor}
+        return {c: {"distractor": distractor, **extra} for c in page.COLUMNS}
+
+    rows = {"mtgcn": row(40.0), "mtgcn+omm+pem": row(4.0), "cahmp": row(10.0), "cahmp+omm+pem": row(1.0)}
+    assert page.distractor_floor(rows) == []  # no ground-truth-label row for any backbone
+    rows["mtgcn+omm+pem w/ GT"] = row(2.0)
+    lines = page.distractor_floor(rows)
+    assert len(lines) == 2 + 3  # CAHMP has no labelled row, the reference model no rows at all
+    assert lines[2] == "| MTGCN + OMM + PEM | -1:0 | 40.0 | 4.0 | 10.0 % | 2.0 | 5.0 % |"
+    split = {name: row(r["0:2"]["distractor"], sampled=r["0:2"]["distractor"] / 4) for name, r in rows.items()}
+    cells = page.distractor_floor(split, "cm")[2].split(" | ")
+    assert "(cm)" in page.distractor_floor(split, "cm")[0]
+    assert cells[-2:] == ["1.0 / 0.5 / 10.0", "8.0 / 4.0 / 80.0 |"]

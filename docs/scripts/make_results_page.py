@@ -101,6 +101,48 @@ def backbone_order(rows: dict) -> list[str]:
     return lines
 
 
+#: (without the modules, with them, with them driven by the ground-truth labels): the reference
+#: model and each backbone.
+MODULE_ROWS = (("w/o OMM+PEM", "ours", "w/ GT"),) + tuple((n, f"{n}+omm+pem", f"{n}+omm+pem w/ GT") for n in BACKBONES)
+
+
+def distractor_floor(rows: dict, units: str = "mm") -> list[str]:
+    """Markdown lines: each model's distractor error with the modules, from its learned gate and from
+    the ground-truth labels, as a share of the same model's without them; with the three-way split,
+    the share of the sampled distractors beside it. Empty when no adapted backbone has a
+    ground-truth-label row."""
+    if not any(labelled in rows for _, _, labelled in MODULE_ROWS[1:]):
+        return []
+    split = any("distractor_sampled" in col for r in rows.values() for col in r.values())
+    header = ["model", "column", f"without ({units})", f"learned gate ({units})", "share",
+              f"ground-truth labels ({units})", "share"]  # fmt: skip
+    if split:
+        header += [f"sampled distractors, learned / labels / without ({units})",
+                   f"idle task objects, learned / labels / without ({units})"]  # fmt: skip
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+    def share(a: float | None, b: float | None) -> str:
+        return "-" if a is None or not b else f"{100 * a / b:.1f} %"
+
+    def mm(row: str, c: str, key: str) -> str:
+        value = _value(rows, row, c, key)
+        return "-" if value is None else f"{value:.1f}"
+
+    for plain, wrapped, labelled in MODULE_ROWS:
+        if not all(r in rows for r in (plain, wrapped, labelled)):
+            continue
+        for c in COLUMNS:
+            base = _value(rows, plain, c, "distractor")
+            cells = [NAMES.get(wrapped, wrapped), c, mm(plain, c, "distractor"), mm(wrapped, c, "distractor"),
+                     share(_value(rows, wrapped, c, "distractor"), base), mm(labelled, c, "distractor"),
+                     share(_value(rows, labelled, c, "distractor"), base)]  # fmt: skip
+            if split:
+                cells += [" / ".join(mm(r, c, key) for r in (wrapped, labelled, plain))
+                          for key in ("distractor_sampled", "distractor_task")]  # fmt: skip
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
@@ -160,6 +202,15 @@ def render_page(results: dict, gif: str | None, notes: str | None = None, compar
         lines += ["", "### The plain backbones against each other", "",
                   "Ordered from the lowest error; the paper's Table 1 has Mod < CAHMP < MTGCN for both the "
                   "overall object error and the human error in every column.", "", *order]
+    floor = distractor_floor(results["rows"], results.get("units", "mm"))
+    if floor:
+        lines += ["", "### Distractors with the ground-truth labels", "",
+                  "Each model with OMM + PEM, its gates driven once by its own classifiers and once by the "
+                  "ground-truth motion and contact labels (rows `<row> w/ GT`), against the same model "
+                  "without the modules; the share is the distractor error with the modules over that "
+                  "without. With the true labels no gate opens on a still object, so what remains is the "
+                  "error of objects put down earlier in the window, which keep the pose their proposal "
+                  "carried them to.", "", *floor]  # fmt: skip
     backbone_runs = results.get("config", {}).get("backbone_rows", {})
     if backbone_runs:
         lines += ["", "### How the backbone rows were made", "",
