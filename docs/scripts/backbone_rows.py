@@ -77,15 +77,23 @@ def train(args: argparse.Namespace) -> int:
 
 
 def _evaluate_one(runs: Path, protocol: dict, row: str) -> dict:
+    """Evaluate one run (reusing an evaluation of the same checkpoint with the same settings)."""
     out = runs / row.replace("+", "_")
     rows = [row] + ([f"{row} w/ GT"] if row.endswith("+omm+pem") else [])
     settings = [f"eval.three_way={str(protocol['three_way']).lower()}",
                 f"eval.visible_object={protocol['visible_object']}"]
     argv = ["omm-pem", "evaluate", str(out), "--rows", *rows, *(a for s in settings for a in ("--set", s))]
-    wall = _run(argv, out / "evaluate.log")
+    done = out / "evaluated.json"
+    previous = json.loads(done.read_text(encoding="utf-8")) if done.is_file() else {}
+    if previous.get("argv") == argv and done.stat().st_mtime > (out / "best.pt").stat().st_mtime:
+        print(f"{row}: reusing its evaluation ({done})", flush=True)
+        wall = previous["eval_wall_s"]
+    else:
+        wall = round(_run(argv, out / "evaluate.log"))
+        done.write_text(json.dumps({"argv": argv, "eval_wall_s": wall}, indent=1) + "\n", encoding="utf-8")
     record = json.loads((out / "row.json").read_text(encoding="utf-8"))
     record["command"] += " && " + _command(argv).replace(str(out), "RUN")
-    record["eval_wall_s"] = round(wall)
+    record["eval_wall_s"] = wall
     return record
 
 
@@ -93,10 +101,19 @@ def evaluate(args: argparse.Namespace) -> int:
     from omm_pem.checkpoint import load_checkpoint
     from omm_pem.evaluate import load_results, write_results
 
-    merged = load_results(args.into / "results.json")  # the backbones are scored by its protocol
-    names = [row for row, _, _ in ROWS]
+    main_results = args.into / "results.json"
+    if main_results.is_file():  # the backbones are scored by the main job's protocol
+        merged = load_results(main_results)
+        protocol = merged.protocol
+    elif args.only:
+        merged, protocol = None, {"three_way": args.three_way, "visible_object": "exclude"}
+    else:
+        raise SystemExit(f"--into: no results.json in {args.into}; run the main job first")
+    names = [row for row, _, _ in ROWS if not args.only or row in args.only]
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:
-        records = dict(zip(names, pool.map(partial(_evaluate_one, args.runs, merged.protocol), names), strict=True))
+        records = dict(zip(names, pool.map(partial(_evaluate_one, args.runs, protocol), names), strict=True))
+    if args.only:  # evaluated ahead of the others; a later run without --only reuses them and merges
+        return 0
     backbone_rows = {}
     for row, record in records.items():
         out = args.runs / row.replace("+", "_")
@@ -125,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--preset", default="quick", help="the main job's preset (default quick)")
         else:
             p.add_argument("--into", type=Path, required=True, help="the main job's folder (its results.json)")
+            p.add_argument("--only", nargs="+", choices=[r for r, _, _ in ROWS], metavar="ROW",
+                           help="evaluate these rows now, without merging (a later run reuses them)")
+            p.add_argument("--three-way", action="store_true",
+                           help="with --only before the main job has finished: its eval.three_way")
     args = parser.parse_args(argv)
     return train(args) if args.phase == "train" else evaluate(args)
 
