@@ -111,7 +111,8 @@ def test_machine_info_is_plain():
     json.dumps(info)
 
 
-def test_results_page_renders_the_job(job, tmp_path):
+def _results_page():
+    """docs/scripts/make_results_page.py, loaded as a module."""
     import importlib.util
     from pathlib import Path
 
@@ -119,6 +120,11 @@ def test_results_page_renders_the_job(job, tmp_path):
     spec = importlib.util.spec_from_file_location("make_results_page", script)
     page = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(page)
+    return page
+
+
+def test_results_page_renders_the_job(job, tmp_path):
+    page = _results_page()
     assert page.main(["--results", str(job / "results.json"), "--out", str(tmp_path / "r.md"), "--gif", "x.gif"]) == 0
     text = (tmp_path / "r.md").read_text()
     assert "omm-pem" in text or "run_main_job" in text
@@ -131,13 +137,7 @@ def test_results_page_renders_the_job(job, tmp_path):
 
 
 def test_results_page_backbone_claims_and_order():
-    import importlib.util
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "docs" / "scripts" / "make_results_page.py"
-    spec = importlib.util.spec_from_file_location("make_results_page", script)
-    page = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(page)
+    page = _results_page()
 
     def row(distractor, overall, human):
         return {c: {"distractor": distractor, "overall": overall, "human": human} for c in page.COLUMNS}
@@ -156,13 +156,7 @@ def test_results_page_backbone_claims_and_order():
 
 
 def test_results_page_distractor_floor():
-    import importlib.util
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "docs" / "scripts" / "make_results_page.py"
-    spec = importlib.util.spec_from_file_location("make_results_page", script)
-    page = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(page)
+    page = _results_page()
 
     def row(distractor, sampled=None):
         extra = {} if sampled is None else {"distractor_sampled": sampled, "distractor_task": 2 * distractor}
