@@ -205,6 +205,7 @@ def evaluate(
     options = dict(skeleton=skeleton, units=units, visible_object=visible_object,
                    three_way=three_way, aggregate=aggregate)  # fmt: skip
     accumulators = {row: MetricAccumulator(**options) for row in rows}
+    labelled = {row: uses_ground_truth_labels(row) for row in rows}
     training = {id(m): (m, m.training) for m in models.values()}
     for m, _ in training.values():
         m.to(device).eval()
@@ -221,7 +222,7 @@ def evaluate(
                 batch = batch.to(device)
                 sides += torch.bincount(batch.side.cpu(), minlength=2)[:2]
                 for row, m in models.items():
-                    labels = uses_ground_truth_labels(row)
+                    labels = labelled[row]
                     if RECONSTRUCTION in columns or "0:2" in columns:
                         out = _forward(m, batch, "reconstruction", labels)
                         for column in (c for c in (RECONSTRUCTION, "0:2") if c in columns):
