@@ -73,7 +73,10 @@ class ContactClassifier(nn.Module):
             entity = entity.addmm_(labels.reshape(B * E, -1), first.weight[:, f:width].t()).view(B, E, -1)
         else:  # one product is faster
             entity = F.linear(torch.cat([features, labels], -1), first.weight[:, :width], first.bias)  # (B, N+1, H)
-        side_bias = first.weight[:, width:].t()[sides]  # (B, S, H)
+        # A product with the one-hot rather than indexing W_s by the sides: the gradient of an
+        # index with repeated entries is accumulated in an order that varies between calls on
+        # several threads, and so would the weights, bit for bit, between runs of one seed.
+        side_bias = F.one_hot(sides, 2).to(first.weight.dtype) @ first.weight[:, width:].t()  # (B, S, H)
         logits = self.net[1:](entity.unsqueeze(1) + side_bias.unsqueeze(2)).squeeze(-1)  # (B, S, N+1)
         real = torch.cat([object_mask, object_mask.new_ones(B, 1)], dim=1)  # (B, N+1)
         return logits.masked_fill(~real.unsqueeze(1), float("-inf"))

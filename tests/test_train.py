@@ -68,6 +68,36 @@ def test_killed_run_resumes_to_the_same_losses(data_root: Path, tmp_path: Path, 
     assert _losses(extended.history) == _losses(full.history)
 
 
+def test_gradients_are_the_same_bit_for_bit_on_every_call_on_two_threads() -> None:
+    """One seed gives one run: a training step's gradients do not depend on how the threads ran.
+
+    The tests run on one thread (conftest); this one uses two, where an accumulation whose order
+    depends on the threads (the backward pass of indexing a weight by repeated indices, as the
+    contact classifier's side columns once were) changes the last bits between calls.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(0)
+        cfg = ForecasterConfig(node_dim=32, hidden=64, head_hidden=64, refiner_hidden=32, refiner_width=64,
+                               bps_size=64)  # fmt: skip
+        model = BimanualForecaster(cfg).train()
+        loss_fn = ForecastLoss(torch.tensor(cfg.arm_index))
+        batch = random_batch(16, bps_size=64, seed=1)
+        grads = []
+        for _ in range(4):
+            torch.manual_seed(1)  # the same Gumbel noise every call
+            model.zero_grad(set_to_none=True)
+            loss_fn(model(batch), batch)["total"].backward()
+            grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    finally:
+        torch.set_num_threads(threads)
+    assert len(grads[0]) == len(list(model.parameters()))
+    for later in grads[1:]:
+        differing = [n for n, g in later.items() if not torch.equal(g, grads[0][n])]
+        assert not differing, f"gradients differ between calls: {differing}"
+
+
 def test_run_folder_contents_and_best_selection(data_root: Path, tmp_path: Path) -> None:
     result = train(_config(data_root, tmp_path / "run", "train.epochs=3"), progress=False)
     out = tmp_path / "run"
