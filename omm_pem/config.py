@@ -310,7 +310,7 @@ def preset(name: str) -> ExperimentConfig:
     ``"paper"``: the defaults: about 3.0 M parameters at KIT MoCap sizes, Adam at lr 1e-3, batch
     64, 500 epochs (``paper.md``). ``"quick"``: half the widths (≈ 0.9 M parameters), BPS of 256
     points, 12 epochs of at most 32 batches of 32 on a small synthetic set (2 subjects), validated
-    every second epoch: the main job with it (both models, evaluation, GIFs) took 4.1 minutes on
+    every second epoch: the main job with it (both models, evaluation, GIFs) took 7.7 minutes on
     2 CPU cores (``docs/results.md``). ``"tiny"``: widths of 16 and 4 + 4
     frames, for tests (seconds).
     """
