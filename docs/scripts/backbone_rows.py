@@ -76,6 +76,11 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _without_run(argv: list[str]) -> list[str]:
+    """An ``omm-pem evaluate RUN ...`` command without its run folder (argument 2)."""
+    return argv[:2] + argv[3:]
+
+
 def _evaluate_one(runs: Path, protocol: dict, row: str) -> dict:
     """Evaluate one run (reusing an evaluation of the same checkpoint with the same settings)."""
     out = runs / row.replace("+", "_")
@@ -85,7 +90,8 @@ def _evaluate_one(runs: Path, protocol: dict, row: str) -> dict:
     argv = ["omm-pem", "evaluate", str(out), "--rows", *rows, *(a for s in settings for a in ("--set", s))]
     done = out / "evaluated.json"
     previous = json.loads(done.read_text(encoding="utf-8")) if done.is_file() else {}
-    if previous.get("argv") == argv and done.stat().st_mtime > (out / "best.pt").stat().st_mtime:
+    same = _without_run(previous.get("argv", [])) == _without_run(argv)  # the runs folder may have moved
+    if same and done.stat().st_mtime > (out / "best.pt").stat().st_mtime:
         print(f"{row}: reusing its evaluation ({done})", flush=True)
         wall = previous["eval_wall_s"]
     else:
