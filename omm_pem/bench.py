@@ -9,6 +9,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   eager model, unless ``--quick`` or ``--no-compile`` (compiling takes minutes);
 - FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
+- for batch 1, where the matrix products have a few rows and reading their weights is the work,
+  the bytes of weights a forecast's products read (:class:`WeightTraffic`) and the time this
+  machine takes to read that much memory (:func:`stream_rate`, measured in the same run);
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
   ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
@@ -46,7 +49,8 @@ from typing import Any
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-__all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "data_path", "data_path_fresh_process"]
+__all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "stream_rate", "WeightTraffic", "data_path",
+           "data_path_fresh_process"]
 
 
 def _sync(device: torch.device) -> None:
@@ -93,6 +97,57 @@ def flop_counter():
     from torch.utils.flop_counter import FlopCounterMode
 
     return FlopCounterMode(display=False, custom_mapping={torch.ops.aten.addmm_: _addmm_flops})
+
+
+class WeightTraffic(TorchDispatchMode):
+    """Within the block, the bytes of the weight operand of every matrix product, each product
+    counted once: ``B`` of ``A @ B`` (``mm``, ``addmm``, ``addmm_``, ``bmm``, ``baddbmm``,
+    ``matmul``), the weight of ``linear`` and the matrix of ``mv`` and ``addmv``.
+
+    For a batch-1 forecast this is the memory its products must read besides their few input rows.
+    Where the weights of a rollout step do not stay in a core's cache until the next step, every
+    product reads its weights again, and the forecast takes at least these bytes over the rate at
+    which the machine reads memory (:func:`stream_rate`).
+
+    Count under ``torch.no_grad``: there the GRUs arrive as their products. Under
+    ``torch.inference_mode`` a GRU arrives whole, and the mode raises ``RuntimeError``.
+
+    Attributes:
+        bytes (int): the total so far.
+    """
+
+    _LAST = {"mm", "addmm", "addmm_", "bmm", "baddbmm", "baddbmm_", "matmul"}  # the weight is the last matrix
+    _FIRST = {"mv", "addmv", "addmv_"}  # the matrix comes before the vector
+    #: ops whose products cannot be read from their arguments (they decompose under torch.no_grad)
+    _WHOLE = {"gru", "gru_cell", "lstm", "lstm_cell", "rnn_tanh", "rnn_relu", "rnn_tanh_cell", "rnn_relu_cell",
+              "einsum", "bilinear"}
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bytes = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.overloadpacket.__name__
+        if name in self._WHOLE:
+            raise RuntimeError(f"WeightTraffic: aten.{name} arrived whole, as under torch.inference_mode; "
+                               "count under torch.no_grad(), where it arrives as its products")
+        weight = None
+        if name == "linear":
+            weight = args[1]
+        elif name in self._LAST or name in self._FIRST:
+            matrices = [a for a in args if isinstance(a, torch.Tensor) and a.dim() >= 2]
+            weight = matrices[-1] if name in self._LAST else matrices[0]
+        if weight is not None:
+            self.bytes += weight.numel() * weight.element_size()
+        return func(*args, **(kwargs or {}))
+
+
+def stream_rate(device: torch.device, nbytes: int, repeats: int = 20) -> float:
+    """This machine's rate of reading memory, bytes/s: the median time of summing a float32
+    buffer of ``nbytes`` (a sum reads every byte once and does next to no arithmetic), the best of
+    three rounds."""
+    buffer = torch.randn(max(1, nbytes // 4), device=device)
+    return max(buffer.numel() * 4 / _median_time(buffer.sum, device, repeats, warmup=3) for _ in range(3))
 
 
 def _model_and_batch(batch_size: int, device: torch.device, **config):
@@ -172,13 +227,16 @@ def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, 
     """Median time of the full reconstruction + forecast in evaluation mode, on new data each call."""
     model, batch = _model_and_batch(batch_size, device, **config)
     model.eval()
-    batches = _new_data(batch, warmup + repeats + 1)
+    batches = _new_data(batch, warmup + repeats + 2)
     with torch.inference_mode():
         seconds = _median_time(lambda: model(next(batches)), device, repeats, warmup)
         with flop_counter() as counter:
             model(next(batches))
+    with torch.no_grad(), WeightTraffic() as traffic:  # the same work; its products decomposed
+        model(next(batches))
     return {"seconds": seconds, "samples_per_s": batch_size / seconds,
-            "flops_per_sample": counter.get_total_flops() / batch_size}
+            "flops_per_sample": counter.get_total_flops() / batch_size, "weight_bytes": traffic.bytes,
+            "parameter_bytes": sum(p.numel() * p.element_size() for p in model.parameters())}
 
 
 def compiled_inference(batch_size: int, device: torch.device, repeats: int, warmup: int,
@@ -522,6 +580,13 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     b128 = inference(128, dev, repeats, warmup, **model)
     result.update(infer_b1_ms=b1["seconds"] * 1e3, infer_b128_samples_per_s=b128["samples_per_s"],
                   infer_flops_per_sample=b128["flops_per_sample"])
+    # What bounds batch 1: the weights its matrix products read, against the rate at which this
+    # machine reads memory, over a buffer the size of the model's parameters (the set a forecast
+    # cycles through).
+    stream = stream_rate(dev, b1["parameter_bytes"])
+    result.update(infer_b1_weight_mb=b1["weight_bytes"] / 2**20, stream_read_gb_per_s=stream / 1e9,
+                  stream_buffer_mb=b1["parameter_bytes"] / 2**20,
+                  infer_b1_weight_read_ms=b1["weight_bytes"] / stream * 1e3)
     result["infer_b1_compiled_ms"] = None
     if compiled if compiled is not None else not quick:
         fast = compiled_inference(1, dev, repeats * 3, warmup, **model)
@@ -596,6 +661,9 @@ def format_report(result: dict[str, Any]) -> str:
     lines.append(f"inference: batch 1 {result['infer_b1_ms']:.2f} ms; batch 128 "
                  f"{result['infer_b128_samples_per_s']:.0f} samples/s "
                  f"({result['infer_flops_per_sample'] / 1e6:.1f} MFLOP/sample)")
+    lines.append(f"batch 1 reads {result['infer_b1_weight_mb']:.1f} MB of weights in its matrix products; at this "
+                 f"machine's streaming read rate ({result['stream_read_gb_per_s']:.1f} GB/s over "
+                 f"{result['stream_buffer_mb']:.1f} MB) that takes {result['infer_b1_weight_read_ms']:.2f} ms")
     if result.get("infer_b1_compiled_ms") is not None:
         lines.append(f"compiled inference ({result['infer_b1_compiled_mode']}): batch 1 "
                      f"{result['infer_b1_compiled_ms']:.2f} ms vs {result['infer_b1_compiled_eager_ms']:.2f} ms "

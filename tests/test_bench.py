@@ -122,6 +122,7 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     for section in ("## Against the targets", "## Training", "## Memory", "## Inference", "## Fast paths",
                     "## Data path"):
         assert section in text
+    assert f"read {result['infer_b1_weight_mb']:.1f} MB of weights" in text and "; compiled" not in text
     lean_row = "| `recompute_gru=True`, `recompute_refiner=True`" + (
         ", `train.malloc_mmap_threshold_mb=4` |" if glibc_malloc() else " |")
     assert lean_row in text
@@ -133,6 +134,8 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     assert page.targets(compiled)[0][1:] == (f"{result['infer_b1_ms']:.1f} ms eager, 2.0 ms compiled",
                                              "authors: 40 ms", True)
     assert "(3.00x)" in page.render_page(compiled) and "(3.00x)" in bench.format_report(compiled)
+    gbs = result["infer_b1_weight_mb"] * 2**20 / 2.0 / 1e6  # the weights read in the 2.0 ms compiled
+    assert f"; compiled, {gbs:.1f} GB/s" in page.render_page(compiled)
 
 
 def test_flop_counter_counts_in_place_products_as_their_out_of_place_form():
@@ -144,6 +147,34 @@ def test_flop_counter_counts_in_place_products_as_their_out_of_place_form():
     with bench.flop_counter() as in_place:
         c.clone().addmm_(a, b)
     assert counted.get_total_flops() == in_place.get_total_flops() == 2 * 4 * 5 * 6
+
+
+def test_weight_traffic_counts_each_products_weight_once():
+    import torch
+
+    linear, cell = torch.nn.Linear(5, 3), torch.nn.GRUCell(4, 6)
+    with torch.no_grad(), bench.WeightTraffic() as counted:
+        linear(torch.randn(2, 5))  # one product: the 3 x 5 weight, whatever the rows
+        linear(torch.randn(7, 5))
+        cell(torch.randn(1, 4))  # two products, W_ih (18 x 4) and W_hh (18 x 6)
+        torch.mv(torch.randn(8, 3), torch.randn(3))
+    assert counted.bytes == 4 * (2 * 15 + 18 * 4 + 18 * 6 + 24)
+    with torch.inference_mode(), bench.WeightTraffic(), pytest.raises(RuntimeError, match="torch.no_grad"):
+        cell(torch.randn(1, 4))  # arrives whole: its products cannot be counted
+
+
+def test_weight_reading_of_a_forecast_and_the_machine(result):
+    import torch
+
+    model, _ = bench._model_and_batch(1, torch.device("cpu"), **TINY)
+    params = sum(p.numel() * 4 for p in model.parameters())
+    assert result["stream_buffer_mb"] * 2**20 == params and result["stream_read_gb_per_s"] > 0
+    # the forecasting stage reads its matrices at each of the 3 future steps (its BPS products once)
+    fc = sum(p.numel() * 4 for name, p in model.named_parameters() if name.startswith("fc_") and p.dim() == 2)
+    assert result["infer_b1_weight_mb"] * 2**20 > 2 * fc
+    expected = result["infer_b1_weight_mb"] * 2**20 / (result["stream_read_gb_per_s"] * 1e9) * 1e3
+    assert result["infer_b1_weight_read_ms"] == pytest.approx(expected)
+    assert "MB of weights" in bench.format_report(result)
 
 
 def test_inference_is_measured_on_new_data_each_call():

@@ -67,6 +67,22 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     ]  # fmt: skip
 
 
+def weight_reading(b: dict) -> str:
+    """The batch-1 paragraph: the weights a forecast reads against the rate this machine reads memory."""
+    mb, rate = b["infer_b1_weight_mb"], b["stream_read_gb_per_s"]
+    paths = [("eager", b["infer_b1_ms"])]
+    if b.get("infer_b1_compiled_ms") is not None:
+        paths.append(("compiled", b["infer_b1_compiled_ms"]))
+    speeds = [(name, mb * 2**20 / ms / 1e6) for name, ms in paths]  # bytes per ms / 1e6 = GB/s
+    achieved = "; ".join(f"{name}, {gbs:.1f} GB/s ({100 * gbs / rate:.1f} % of it)" for name, gbs in speeds)
+    return (f"What batch 1 must read: one forecast's matrix products read {mb:.1f} MB of weights (counted with "
+            "`omm_pem.bench.WeightTraffic`, each product's weight operand once; the model's parameters are "
+            f"{b['stream_buffer_mb']:.1f} MB). This machine reads memory at {rate:.1f} GB/s "
+            "(`omm_pem.bench.stream_rate`: a sum over a buffer the size of the parameters, the set a forecast "
+            f"cycles through), so reading those weights takes at least {b['infer_b1_weight_read_ms']:.2f} ms. "
+            f"The forecasts above read them at: {achieved}.")
+
+
 DEFAULT_MODEL = "the defaults: the paper's model at KIT MoCap sizes"
 VARIANTS = ("recompute_gru_variant", "recompute_variant", "low_memory_variant")
 
@@ -156,6 +172,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
                  f"compiles, took {b['infer_b1_compile_s']:.0f} s; its forecasts differed from the eager ones by "
                  f"at most {b['infer_b1_compiled_max_abs_diff']:.1e} (float32 rounding of fused kernels)."]
                 if b.get("infer_b1_compiled_ms") is not None else []),
+              *(["", weight_reading(b)] if "infer_b1_weight_mb" in b else []),
               "", "## Fast paths against the plain paths they replace", "",
               "Measured in the same run on the same inputs; each fast path is a switch and is tested for equality "
               "with its plain path.", "", "| fast path | fast (ms) | plain (ms) | plain / fast |",
