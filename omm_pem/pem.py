@@ -73,10 +73,18 @@ class ContactClassifier(nn.Module):
             entity = entity.addmm_(labels.reshape(B * E, -1), first.weight[:, f:width].t()).view(B, E, -1)
         else:  # one product is faster
             entity = F.linear(torch.cat([features, labels], -1), first.weight[:, :width], first.bias)  # (B, N+1, H)
-        # A product with the one-hot rather than indexing W_s by the sides: the gradient of an
-        # index with repeated entries is accumulated in an order that varies between calls on
-        # several threads, and so would the weights, bit for bit, between runs of one seed.
-        side_bias = F.one_hot(sides, 2).to(first.weight.dtype) @ first.weight[:, width:].t()  # (B, S, H)
+        w_side = first.weight[:, width:]  # (H, 2): column s is side s's bias
+        if torch.is_grad_enabled():
+            # A product with the one-hot rather than indexing W_s by the sides: the gradient of an
+            # index with repeated entries is accumulated in an order that varies between calls on
+            # several threads, and so would the weights, bit for bit, between runs of one seed.
+            side_bias = F.one_hot(sides, 2).to(w_side.dtype) @ w_side.t()  # (B, S, H)
+        else:
+            # Without gradients, the columns themselves: the same values (1·w + 0·w' is exact), and
+            # no product with a column slice of the weight, which TorchInductor's CPU matrix-product
+            # template miscompiles when the weights are frozen (torch 2.13, max-autotune: it reads
+            # the slice from the weight's first columns; tests/test_compiled.py).
+            side_bias = w_side.t()[sides]  # (B, S, H)
         logits = self.net[1:](entity.unsqueeze(1) + side_bias.unsqueeze(2)).squeeze(-1)  # (B, S, N+1)
         real = torch.cat([object_mask, object_mask.new_ones(B, 1)], dim=1)  # (B, N+1)
         return logits.masked_fill(~real.unsqueeze(1), float("-inf"))
