@@ -670,7 +670,9 @@ def format_report(result: dict[str, Any]) -> str:
                      "eager in "
                      f"alternation ({result['infer_b1_compiled_eager_ms'] / result['infer_b1_compiled_ms']:.2f}x); "
                      f"first call (compiling) {result['infer_b1_compile_s']:.0f} s; largest difference "
-                     f"{result['infer_b1_compiled_max_abs_diff']:.1e}")
+                     f"{result['infer_b1_compiled_max_abs_diff']:.1e}"
+                     + ("" if result["infer_b1_compiled_max_abs_diff"] <= 1e-3 else
+                        " (MORE than float32 rounding: a decision went the other way, or the graph is wrong)"))
     else:
         lines.append("compiled inference: not measured (--quick or --no-compile)")
     for bs in (32, 128):

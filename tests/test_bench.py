@@ -134,6 +134,10 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     assert page.targets(compiled)[0][1:] == (f"{result['infer_b1_ms']:.1f} ms eager, 2.0 ms compiled",
                                              "authors: 40 ms", True)
     assert "(3.00x)" in page.render_page(compiled) and "(3.00x)" in bench.format_report(compiled)
+    assert "float32 rounding of fused kernels" in page.render_page(compiled)
+    wrong = {**compiled, "infer_b1_compiled_max_abs_diff": 23.2}  # what a miscompiled graph gave
+    assert "more than float32 rounding explains" in page.render_page(wrong)
+    assert "MORE than float32 rounding" in bench.format_report(wrong)
     gbs = result["infer_b1_weight_mb"] * 2**20 / 2.0 / 1e6  # the weights read in the 2.0 ms compiled
     assert f"; compiled, {gbs:.1f} GB/s" in page.render_page(compiled)
 

@@ -67,6 +67,20 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     ]  # fmt: skip
 
 
+#: The largest difference between compiled and eager forecasts (in the data's units) that float32
+#: rounding explains; the measured ones were about 1e-5.
+ROUNDING = 1e-3
+
+
+def _rounding(diff: float) -> str:
+    """What a difference between the compiled and the eager forecasts means."""
+    if diff <= ROUNDING:
+        return " (float32 rounding of fused kernels)"
+    return (f", **more than float32 rounding explains** (above {ROUNDING:g}): either a decision (a contact or a "
+            "gate) near its threshold went the other way, or the compiled graph computes something else; "
+            "look before trusting its times")
+
+
 def weight_reading(b: dict) -> str:
     """The batch-1 paragraph: the weights a forecast reads against the rate this machine reads memory."""
     mb, rate = b["infer_b1_weight_mb"], b["stream_read_gb_per_s"]
@@ -170,7 +184,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
                  f"{b['infer_b1_compiled_ms']:.2f} against {b['infer_b1_compiled_eager_ms']:.2f} ms "
                  f"({b['infer_b1_compiled_eager_ms'] / b['infer_b1_compiled_ms']:.2f}x). Its first call, which "
                  f"compiles, took {b['infer_b1_compile_s']:.0f} s; its forecasts differed from the eager ones by "
-                 f"at most {b['infer_b1_compiled_max_abs_diff']:.1e} (float32 rounding of fused kernels)."]
+                 f"at most {b['infer_b1_compiled_max_abs_diff']:.1e}{_rounding(b['infer_b1_compiled_max_abs_diff'])}."]
                 if b.get("infer_b1_compiled_ms") is not None else []),
               *(["", weight_reading(b)] if "infer_b1_weight_mb" in b else []),
               "", "## Fast paths against the plain paths they replace", "",
