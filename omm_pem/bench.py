@@ -53,6 +53,11 @@ __all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "stream_rate
            "data_path_fresh_process"]
 
 
+#: The largest difference between compiled and eager forecasts (in the data's units) that float32
+#: rounding of fused kernels explains; the measured ones are about 1e-5.
+ROUNDING_TOLERANCE = 1e-3
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -671,7 +676,7 @@ def format_report(result: dict[str, Any]) -> str:
                      f"alternation ({result['infer_b1_compiled_eager_ms'] / result['infer_b1_compiled_ms']:.2f}x); "
                      f"first call (compiling) {result['infer_b1_compile_s']:.0f} s; largest difference "
                      f"{result['infer_b1_compiled_max_abs_diff']:.1e}"
-                     + ("" if result["infer_b1_compiled_max_abs_diff"] <= 1e-3 else
+                     + ("" if result["infer_b1_compiled_max_abs_diff"] <= ROUNDING_TOLERANCE else
                         " (MORE than float32 rounding: a decision went the other way, or the graph is wrong)"))
     else:
         lines.append("compiled inference: not measured (--quick or --no-compile)")

@@ -130,18 +130,19 @@ def test_the_contact_classifier_compiles_right_with_the_default_mode_and_frozen_
     """The wrapper's default mode with frozen weights, on the one piece it once got wrong: TorchInductor's
     CPU matrix-product template (torch 2.13) read a column slice of a frozen weight from the weight's
     first columns, so the side columns of φ_c2's first layer, taken by a product with the side one-hot,
-    gave every side the bias of the label columns before them. The whole model takes minutes to compile
-    in this mode; the classifier alone takes seconds."""
-    from omm_pem.model.compiled import COMPILE_MODES
+    gave every side the weights of the first two feature columns instead. The whole model takes minutes
+    to compile in this mode; the classifier alone takes seconds."""
+    import inspect
+
     from omm_pem.pem import ContactClassifier
 
-    assert COMPILE_MODES[-1] == "max-autotune-no-cudagraphs"  # the wrapper's default
+    mode = inspect.signature(CompiledForecaster).parameters["mode"].default
     torch.manual_seed(0)
     classifier = ContactClassifier(16, 5, hidden=16).eval().requires_grad_(False)
     features, labels = torch.randn(2, 5, 16), torch.randn(2, 5, 5)
     sides, mask = torch.tensor([[0, 1], [1, 0]]), torch.tensor([[True, True, False, True]] * 2)
     with torch.no_grad(), torch._inductor.config.patch(freezing=True):
-        compiled = torch.compile(classifier, mode=COMPILE_MODES[-1], dynamic=False)
+        compiled = torch.compile(classifier, mode=mode, dynamic=False)
         got = compiled(features, labels, sides, mask)
         want = classifier(features, labels, sides, mask)
     assert torch.equal(torch.isinf(got), torch.isinf(want))

@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 from omm_pem._atomic import atomic_write
+from omm_pem.bench import ROUNDING_TOLERANCE
 
 #: Figures for the authors' public implementation (about 3.0 M parameters) on a machine of the
 #: kind the benchmark ran on (2 cores, torch 2.13 CPU, 2 threads). Not measured by this project.
@@ -67,18 +68,13 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     ]  # fmt: skip
 
 
-#: The largest difference between compiled and eager forecasts (in the data's units) that float32
-#: rounding explains; the measured ones were about 1e-5.
-ROUNDING = 1e-3
-
-
 def _rounding(diff: float) -> str:
     """What a difference between the compiled and the eager forecasts means."""
-    if diff <= ROUNDING:
+    if diff <= ROUNDING_TOLERANCE:
         return " (float32 rounding of fused kernels)"
-    return (f", **more than float32 rounding explains** (above {ROUNDING:g}): either a decision (a contact or a "
-            "gate) near its threshold went the other way, or the compiled graph computes something else; "
-            "look before trusting its times")
+    return (f", **more than float32 rounding explains** (above {ROUNDING_TOLERANCE:g}): either a decision "
+            "(a contact or a gate) near its threshold went the other way, or the compiled graph computes "
+            "something else; look before trusting its times")
 
 
 def weight_reading(b: dict) -> str:
