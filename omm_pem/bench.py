@@ -232,15 +232,26 @@ def inference(batch_size: int, device: torch.device, repeats: int, warmup: int, 
     """Median time of the full reconstruction + forecast in evaluation mode, on new data each call."""
     model, batch = _model_and_batch(batch_size, device, **config)
     model.eval()
-    batches = _new_data(batch, warmup + repeats + 2)
+    batches = _new_data(batch, warmup + repeats + 1)
     with torch.inference_mode():
         seconds = _median_time(lambda: model(next(batches)), device, repeats, warmup)
         with flop_counter() as counter:
             model(next(batches))
-    with torch.no_grad(), WeightTraffic() as traffic:  # the same work; its products decomposed
-        model(next(batches))
     return {"seconds": seconds, "samples_per_s": batch_size / seconds,
-            "flops_per_sample": counter.get_total_flops() / batch_size, "weight_bytes": traffic.bytes,
+            "flops_per_sample": counter.get_total_flops() / batch_size}
+
+
+def weight_reading(device: torch.device, **config) -> dict[str, float]:
+    """What a batch-1 forecast must read: the bytes of its products' weights (:class:`WeightTraffic`,
+    one forecast on new data, as :func:`inference` times it) and of the model's parameters."""
+    model, batch = _model_and_batch(1, device, **config)
+    model.eval()
+    first, counted = _new_data(batch, 2)
+    with torch.no_grad():
+        model(first)  # Φ folds its BatchNorms into its weights once per model, as before the timed calls
+        with WeightTraffic() as traffic:  # the work inference() times; its products decomposed
+            model(counted)
+    return {"weight_bytes": traffic.bytes,
             "parameter_bytes": sum(p.numel() * p.element_size() for p in model.parameters())}
 
 
@@ -588,10 +599,11 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     # What bounds batch 1: the weights its matrix products read, against the rate at which this
     # machine reads memory, over a buffer the size of the model's parameters (the set a forecast
     # cycles through).
-    stream = stream_rate(dev, b1["parameter_bytes"])
-    result.update(infer_b1_weight_mb=b1["weight_bytes"] / 2**20, stream_read_gb_per_s=stream / 1e9,
-                  stream_buffer_mb=b1["parameter_bytes"] / 2**20,
-                  infer_b1_weight_read_ms=b1["weight_bytes"] / stream * 1e3)
+    read = weight_reading(dev, **model)
+    stream = stream_rate(dev, read["parameter_bytes"])
+    result.update(infer_b1_weight_mb=read["weight_bytes"] / 2**20, stream_read_gb_per_s=stream / 1e9,
+                  stream_buffer_mb=read["parameter_bytes"] / 2**20,
+                  infer_b1_weight_read_ms=read["weight_bytes"] / stream * 1e3)
     result["infer_b1_compiled_ms"] = None
     if compiled if compiled is not None else not quick:
         fast = compiled_inference(1, dev, repeats * 3, warmup, **model)
