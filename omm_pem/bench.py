@@ -49,8 +49,8 @@ from typing import Any
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-__all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "stream_rate", "WeightTraffic", "data_path",
-           "data_path_fresh_process"]
+__all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "stream_rate", "WeightTraffic", "weight_reading",
+           "ROUNDING_TOLERANCE", "data_path", "data_path_fresh_process"]
 
 
 #: The largest difference between compiled and eager forecasts (in the data's units) that float32
