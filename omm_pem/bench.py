@@ -5,8 +5,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - a training step at batch 32 and 128, forward, backward and optimiser step separately, for the
   full model and for the plain-heads ablation (the equal-work comparison with the authors' release);
 - inference: the full reconstruction + 20-step forecast at batch 1 (latency) and 128 (throughput);
-  at batch 1 also compiled (:class:`~omm_pem.CompiledForecaster`), timed in alternation with the
-  eager model, unless ``--quick`` or ``--no-compile`` (compiling takes minutes);
+  at batch 1 also compiled (:class:`~omm_pem.CompiledForecaster`, unrolled and one graph per
+  rollout step), timed in turn with the eager model, unless ``--quick`` or ``--no-compile``
+  (compiling takes minutes);
 - FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
 - for batch 1, where the matrix products have a few rows and reading their weights is the work,
@@ -257,37 +258,43 @@ def weight_reading(device: torch.device, **config) -> dict[str, float]:
 
 def compiled_inference(batch_size: int, device: torch.device, repeats: int, warmup: int,
                        mode: str = "max-autotune-no-cudagraphs", **config) -> dict[str, float]:
-    """:class:`~omm_pem.CompiledForecaster` against the eager model on the same new data, in this
-    run: the first call's time (it compiles), the median of later calls for both, and the largest
-    difference between their forecasts."""
+    """:class:`~omm_pem.CompiledForecaster` (unrolled, the default) against the same compiled one
+    graph per rollout step (``unroll=False``) and the eager model, on the same new data, in this
+    run: each one's first call (it compiles), the medians of later calls, timed in turn, and the
+    largest difference between the compiled and the eager forecasts (of either compiled model)."""
     from .model import CompiledForecaster
 
     model, batch = _model_and_batch(batch_size, device, **config)
     model.eval()
-    fast = CompiledForecaster(model, mode=mode)
-    start = time.perf_counter()
-    out = fast(batch)
-    _sync(device)
-    compile_s = time.perf_counter() - start
     with torch.no_grad():
         want = model(batch).forecast
-    diff = max((out.forecast.human - want.human).abs().max().item(),
-               (out.forecast.objects - want.objects).abs().max().item())
-    calls = 2 * (warmup + repeats)
+    runs: dict[str, Callable[[Any], Any]] = {}
+    compile_s: dict[str, float] = {}
+    diff = 0.0
+    for name, unroll in (("compiled", True), ("per_step", False)):
+        runs[name] = CompiledForecaster(model, mode=mode, unroll=unroll)
+        start = time.perf_counter()
+        out = runs[name](batch)
+        _sync(device)
+        compile_s[name] = time.perf_counter() - start
+        diff = max(diff, (out.forecast.human - want.human).abs().max().item(),
+                   (out.forecast.objects - want.objects).abs().max().item())
+    runs["eager"] = model
+    calls = len(runs) * (warmup + repeats)
     batches = _new_data(batch, calls)
-    seconds: dict[str, list[float]] = {"compiled": [], "eager": []}
+    seconds: dict[str, list[float]] = {name: [] for name in runs}
     with torch.no_grad():
-        for i in range(calls):  # alternating, so that a change in the machine's load hits both
-            name = "compiled" if i % 2 == 0 else "eager"
-            run = fast if name == "compiled" else model
+        for i in range(calls):  # in turn, so that a change in the machine's load hits all of them
+            name = list(runs)[i % len(runs)]
             _sync(device)
             t0 = time.perf_counter()
-            run(next(batches))
+            runs[name](next(batches))
             _sync(device)
-            if i >= 2 * warmup:
+            if i >= len(runs) * warmup:
                 seconds[name].append(time.perf_counter() - t0)
-    compiled, eager = (statistics.median(seconds[k]) for k in ("compiled", "eager"))
-    return {"seconds": compiled, "eager_seconds": eager, "compile_s": compile_s, "max_abs_diff": diff,
+    median = {name: statistics.median(values) for name, values in seconds.items()}
+    return {"seconds": median["compiled"], "per_step_seconds": median["per_step"], "eager_seconds": median["eager"],
+            "compile_s": compile_s["compiled"], "per_step_compile_s": compile_s["per_step"], "max_abs_diff": diff,
             "mode": mode}
 
 
@@ -609,6 +616,8 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         fast = compiled_inference(1, dev, repeats * 3, warmup, **model)
         result.update(infer_b1_compiled_ms=fast["seconds"] * 1e3,
                       infer_b1_compiled_eager_ms=fast["eager_seconds"] * 1e3, infer_b1_compile_s=fast["compile_s"],
+                      infer_b1_compiled_per_step_ms=fast["per_step_seconds"] * 1e3,
+                      infer_b1_compile_per_step_s=fast["per_step_compile_s"],
                       infer_b1_compiled_max_abs_diff=fast["max_abs_diff"], infer_b1_compiled_mode=fast["mode"])
     for bs in ((128,) if quick else (32, 128)):
         step = train_step(bs, dev, repeats, warmup, **model)
@@ -686,7 +695,9 @@ def format_report(result: dict[str, Any]) -> str:
                      f"{result['infer_b1_compiled_ms']:.2f} ms vs {result['infer_b1_compiled_eager_ms']:.2f} ms "
                      "eager in "
                      f"alternation ({result['infer_b1_compiled_eager_ms'] / result['infer_b1_compiled_ms']:.2f}x); "
-                     f"first call (compiling) {result['infer_b1_compile_s']:.0f} s; largest difference "
+                     f"first call (compiling) {result['infer_b1_compile_s']:.0f} s; one graph per rollout step "
+                     f"{result['infer_b1_compiled_per_step_ms']:.2f} ms (compiling "
+                     f"{result['infer_b1_compile_per_step_s']:.0f} s); largest difference "
                      f"{result['infer_b1_compiled_max_abs_diff']:.1e}"
                      + ("" if result["infer_b1_compiled_max_abs_diff"] <= ROUNDING_TOLERANCE else
                         " (MORE than float32 rounding: a decision went the other way, or the graph is wrong)"))

@@ -13,18 +13,20 @@ refines it (every frame, both sides), so the refiner can take the BPS as a table
 index: each first-layer product ``W_bps BN(BPS)`` is then computed once per table row and gathered,
 and the BatchNorm statistics weight each table row by how often it is used, which gives the
 statistics of the repeated rows exactly. In evaluation, with its BatchNorms folded into the
-products, the refiner keeps those table products for as long as the table and its weights stay the
-same, so a forecast rollout, which refines with the same BPS at every step, takes them once. Its
-input is object-centric: the kept joints of
-``y ∘ m`` and the object's markers are expressed relative to the object's centroid c_i, and c_i is
-added back to the predicted arm, so translating the pose and the object by a vector translates the
-refined arm by the same vector (``tests/test_grabnet.py``).
+products, a forecast rollout, which refines with the same BPS at every step, takes those table
+products once: its caller passes them in (:meth:`GrabNetRefiner.bps_products`, as the reference
+model does, compiled or not), or the refiner keeps them for as long as the table and its weights
+stay the same. Its input is object-centric: the kept joints of ``y ∘ m`` and the object's
+markers are expressed relative to the object's centroid c_i, and c_i is added back to the
+predicted arm, so translating the pose and the object by a vector translates the refined arm by
+the same vector (``tests/test_grabnet.py``).
 """
 
 from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator, Sequence
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -38,6 +40,22 @@ __all__ = ["GrabNetRefiner", "ResBlock", "MaskedBatchNorm1d"]
 #: One block of a layer's input columns: an (R, F) tensor, or ``(table, index)`` for the rows
 #: ``table[index]`` of a (U, F) table, whose product with the weight is then taken once per table row.
 Part = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+
+
+class _FoldedBlock(NamedTuple):
+    """A ResBlock in evaluation with its BatchNorms folded in (:meth:`GrabNetRefiner._fold_block`):
+    ``[fc1 | skip](x) = x @ w + b`` (fc1 and skip stacked, (Fin, H + W)) and ``fc2(u) = u @ v + c``.
+    ``w_bps`` (the first P input rows, the BPS's; None without a BPS) and ``w_cond`` (the other
+    rows) are tensors of their own, never views into ``w``: TorchInductor's CPU matrix-product
+    template (torch 2.13, max-autotune with frozen weights) reads a view of a frozen weight from
+    the weight's start, whatever its offset (``tests/test_compiled.py``)."""
+
+    w: torch.Tensor
+    w_bps: torch.Tensor | None
+    w_cond: torch.Tensor
+    b: torch.Tensor
+    v: torch.Tensor
+    c: torch.Tensor
 
 
 class MaskedBatchNorm1d(nn.BatchNorm1d):
@@ -248,6 +266,7 @@ class GrabNetRefiner(nn.Module):
         - markers: (R, K, D), the object x_i
         - bps: (R, P), or a (U, P) table with ``bps_index``; None when ``bps_size == 0``
         - bps_index: (R,) long in [0, U) or None: row r uses ``bps[bps_index[r]]``
+        - bps_products: (U, 2 (H + W)) or None, evaluation only: :meth:`bps_products` of ``bps``
         - side: (R,) long, 0 left / 1 right
         - label: (R, label_dim) or None
         - row_weight: (R,) in {0, 1} or None, rows that enter the BatchNorm statistics
@@ -301,7 +320,7 @@ class GrabNetRefiner(nn.Module):
         self.fold_in_eval = True
         self.recompute = bool(recompute)
         self._folded: tuple | None = None  # see _folded_weights
-        self._bps_cache: tuple | None = None  # see _bps_products
+        self._bps_cache: tuple | None = None  # see _kept_bps_products
 
     def forward(
         self,
@@ -312,9 +331,14 @@ class GrabNetRefiner(nn.Module):
         label: torch.Tensor | None = None,
         row_weight: torch.Tensor | None = None,
         bps_index: torch.Tensor | None = None,
+        bps_products: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Refine the arm of ``side`` for each row; see the class docstring for shapes."""
-        self._check(context, markers, bps, side, label, bps_index)
+        """Refine the arm of ``side`` for each row; see the class docstring for shapes.
+
+        ``bps_products`` (evaluation only): :meth:`bps_products` of the table ``bps``, a row per
+        table row, used in place of the BPS columns' products.
+        """
+        self._check(context, markers, bps, side, label, bps_index, bps_products)
         centroid = self._centroid(markers)  # (R, D)
         kept = self.keep[:, None]  # (J, 1)
         local_pose = torch.where(kept, context - centroid[:, None], 0.0)  # (R, J, D)
@@ -324,17 +348,22 @@ class GrabNetRefiner(nn.Module):
             parts.append(label)
         if self._can_fold():
             weights = self._folded_weights()
-            # the BPS products once per table, kept over a rollout; an inference tensor cannot be
-            # kept (no version counter), and its whole table at every step would cost more than its
-            # rows; a compiled graph keeps nothing between calls either
+            # Without products from the caller, the BPS products once per table, kept over a
+            # rollout; an inference tensor cannot be kept (no version counter), and its whole table
+            # at every step would cost more than its rows; a compiled graph keeps nothing between
+            # calls either (the caller passes bps_products instead).
             keep = not (torch.compiler.is_compiling() or bps is None or bps.is_inference())
-            if self.bps_norm is not None and bps_index is not None and keep:
-                products = self._bps_products(bps, weights)
-                out = self._folded_forward(torch.cat(parts, dim=-1), weights, products, bps_index)
+            if bps_products is None and self.bps_norm is not None and bps_index is not None and keep:
+                bps_products = self._kept_bps_products(bps, weights)
+            if bps_products is not None:
+                out = self._folded_forward(torch.cat(parts, dim=-1), weights, bps_products, bps_index)
             else:
                 if self.bps_norm is not None:
                     parts.insert(0, bps if bps_index is None else bps.index_select(0, bps_index))
                 out = self._folded_forward(torch.cat(parts, dim=-1), weights)
+        elif bps_products is not None:
+            raise ValueError("bps_products: only in evaluation without gradients, where Φ folds its BatchNorms "
+                             "(bps_products() returns None otherwise); pass bps alone")
         elif self.recompute and self.training and torch.is_grad_enabled():
             out = self._recomputed_forward(parts, bps, row_weight, bps_index)
         else:
@@ -380,8 +409,8 @@ class GrabNetRefiner(nn.Module):
         return (self.fold_in_eval and not self.training and not torch.is_grad_enabled()
                 and self.block1.skip is not None and self.block2.skip is not None)
 
-    def _folded_forward(self, x0: torch.Tensor, weights: tuple[torch.Tensor, ...],
-                        bps_products: tuple[torch.Tensor, torch.Tensor] | None = None,
+    def _folded_forward(self, x0: torch.Tensor, weights: tuple[_FoldedBlock, _FoldedBlock],
+                        bps_products: torch.Tensor | None = None,
                         bps_index: torch.Tensor | None = None) -> torch.Tensor:
         """The same function as :meth:`_forward` in evaluation, in five products.
 
@@ -389,40 +418,60 @@ class GrabNetRefiner(nn.Module):
         BN(W u + b) = (σ W) u + (σ b + τ), and W_P BN(BPS) = (W_P diag σ) BPS + W_P τ for the BPS
         columns of every product that reads X0. Each block's fc1 and skip read the same input, so
         they are stacked into one product. ``x0`` holds the raw BPS in place of BN(BPS), or, with
-        ``bps_products`` (:meth:`_bps_products`, a row per table row) and ``bps_index``, only the
-        condition columns: the BPS columns' products are then gathered from the table.
+        ``bps_products`` (:meth:`bps_products`, a row per table row, gathered with ``bps_index``,
+        or a row per row without it), only the condition columns: the BPS columns' products are
+        then taken from the table.
         """
         a = self.block1.negative_slope
-        w1, b1, v1, c1, w2, b2, v2, c2 = weights  # _folded_weights()
+        one, two = weights  # _folded_weights()
         H1, H2 = self.block1.fc1.out_features, self.block2.fc1.out_features
         if bps_products is None:
-            h = _folded_block(torch.addmm(b1, x0, w1), v1, c1, H1, a)
-            h = _folded_block(torch.addmm(b2, torch.cat([x0, h], dim=-1), w2), v2, c2, H2, a)
+            h = _folded_block(torch.addmm(one.b, x0, one.w), one.v, one.c, H1, a)
+            h = _folded_block(torch.addmm(two.b, torch.cat([x0, h], dim=-1), two.w), two.v, two.c, H2, a)
             return self.head(h)
-        P = self.bps_size
-        first, second = (t.index_select(0, bps_index) for t in bps_products)  # (R, H + W) each
-        h = _folded_block(first.addmm_(x0, w1[P:]), v1, c1, H1, a)
-        h = _folded_block(second.addmm_(torch.cat([x0, h], dim=-1), w2[P:]), v2, c2, H2, a)
+        rows = bps_products if bps_index is None else bps_products.index_select(0, bps_index)
+        first, second = rows.split([one.w.shape[1], two.w.shape[1]], dim=1)  # (R, H + W) each
+        h = _folded_block(torch.addmm(first, x0, one.w_cond), one.v, one.c, H1, a)
+        h = _folded_block(torch.addmm(second, torch.cat([x0, h], dim=-1), two.w_cond), two.v, two.c, H2, a)
         return self.head(h)
 
-    def _bps_products(self, table: torch.Tensor, weights: tuple) -> tuple[torch.Tensor, torch.Tensor]:
-        """Both blocks' folded first-layer products with the BPS columns, biases included, for
-        each row of a (U, P) table: (U, H + W) twice. Kept while the same table (the same memory,
-        shape and strides, unchanged in place) and the folded weights stay, so that a rollout,
-        which refines with the same BPS at every step, takes them once. The cache holds the table
-        itself, so its memory cannot be reused by another tensor while it is cached. Not for an
-        inference tensor (it has no version counter to tell a change)."""
+    def bps_products(self, table: torch.Tensor) -> torch.Tensor | None:
+        r"""Both blocks' folded first-layer products with the BPS columns, biases included, for
+        each row of a (U, P) table: (U, 2 (H + W)), block 1's columns first.
+
+        In evaluation the rows of X0 that come from an object's BPS give the same products at every
+        step of a rollout, ``b + W_P BN(BPS_i)``; a caller that refines with the same table over
+        many calls takes them once here and passes them to :meth:`forward` as ``bps_products``
+        (the reference model's rollout does; a compiled graph, which keeps nothing between calls,
+        then reads its weights' BPS columns once per forecast instead of once per step).
+
+        Returns:
+            Tensor | None: the products, or None where they cannot stand in for the BPS: in
+            training, with gradients, with ``fold_in_eval`` off, or without a BPS input.
+        """
+        if self.bps_norm is None or not self._can_fold():
+            return None
+        check_dims("table", table, 2, "(U, P)", last=self.bps_size)
+        return self._table_products(table, self._folded_weights())
+
+    def _table_products(self, table: torch.Tensor, weights: tuple[_FoldedBlock, _FoldedBlock]) -> torch.Tensor:
+        return torch.cat([torch.addmm(block.b, table, block.w_bps) for block in weights], dim=1)
+
+    def _kept_bps_products(self, table: torch.Tensor, weights: tuple) -> torch.Tensor:
+        """:meth:`bps_products`, kept while the same table (the same memory, shape and strides,
+        unchanged in place) and the folded weights stay, so that a rollout whose caller does not
+        pass them, which refines with the same BPS at every step, takes them once. The cache holds
+        the table itself, so its memory cannot be reused by another tensor while it is cached. Not
+        for an inference tensor (it has no version counter to tell a change)."""
         key = (table.data_ptr(), tuple(table.shape), table.stride(), table.dtype, table.device)
         cached = self._bps_cache
         if cached is not None and cached[0] == key and cached[1] is weights and cached[2] == table._version:
             return cached[4]
-        w1, b1, _, _, w2, b2, _, _ = weights
-        P = self.bps_size
-        products = (torch.addmm(b1, table, w1[:P]), torch.addmm(b2, table, w2[:P]))
+        products = self._table_products(table, weights)
         self._bps_cache = (key, weights, table._version, table, products)
         return products
 
-    def _folded_weights(self) -> tuple[torch.Tensor, ...]:
+    def _folded_weights(self) -> tuple[_FoldedBlock, _FoldedBlock]:
         """The folded, transposed weights; rebuilt whenever a tensor they are made from changes in
         place (an optimiser step, ``load_state_dict``, training-mode statistics) or is replaced
         (``.to``, an assigned parameter). Inside a compiled graph they are computed, not kept (with
@@ -440,9 +489,9 @@ class GrabNetRefiner(nn.Module):
             self._folded = None if versions is None else cached
         return cached[2]
 
-    def _fold(self) -> tuple[torch.Tensor, ...]:
-        """Both blocks' folded weights, contiguous (see :meth:`_fold_block`)."""
-        return tuple(w.contiguous() for w in (*self._fold_block(self.block1), *self._fold_block(self.block2)))
+    def _fold(self) -> tuple[_FoldedBlock, _FoldedBlock]:
+        """Both blocks' folded weights (:meth:`_fold_block`)."""
+        return self._fold_block(self.block1), self._fold_block(self.block2)
 
     def _fold_sources(self) -> tuple[torch.Tensor, ...]:
         """Every tensor the folded weights are made from."""
@@ -455,17 +504,24 @@ class GrabNetRefiner(nn.Module):
             out += [layer.weight, layer.bias]
         return tuple(out)
 
-    def _fold_block(self, block: ResBlock) -> tuple[torch.Tensor, ...]:
+    def _fold_block(self, block: ResBlock) -> _FoldedBlock:
+        """One block's folded weights, each transposed, contiguous and a tensor of its own."""
         sigma1, tau1 = _bn_affine(block.bn1)
         sigma2, tau2 = _bn_affine(block.bn2)
         w = torch.cat([sigma1[:, None] * block.fc1.weight, block.skip.weight])  # (H + W, Fin)
         b = torch.cat([sigma1 * block.fc1.bias + tau1, block.skip.bias])
+        w_bps = None
         if self.bps_norm is not None:  # the first P input columns read BN(BPS)
             sigma_p, tau_p = _bn_affine(self.bps_norm)
             P = self.bps_size
             b = b + w[:, :P] @ tau_p
-            w = torch.cat([w[:, :P] * sigma_p, w[:, P:]], dim=1)
-        return w.t(), b, (sigma2[:, None] * block.fc2.weight).t(), sigma2 * block.fc2.bias + tau2
+            w_bps = (w[:, :P] * sigma_p).t().contiguous()  # (P, H + W)
+            w_cond = w[:, P:].t().contiguous()  # a copy: the columns are strided
+            w = torch.cat([w_bps, w_cond])  # (Fin, H + W)
+        else:
+            w = w_cond = w.t().contiguous()
+        v = (sigma2[:, None] * block.fc2.weight).t().contiguous()
+        return _FoldedBlock(w, w_bps, w_cond, b, v, (sigma2 * block.fc2.bias + tau2).contiguous())
 
     def _centroid(self, markers: torch.Tensor) -> torch.Tensor:
         centroid = markers.mean(dim=1)  # (R, D)
@@ -475,7 +531,7 @@ class GrabNetRefiner(nn.Module):
             return centroid * centroid.new_tensor([1.0, 1.0, 0.0])
         return centroid
 
-    def _check(self, context, markers, bps, side, label, bps_index=None) -> None:
+    def _check(self, context, markers, bps, side, label, bps_index=None, bps_products=None) -> None:
         check_dims("context", context, 3, "(R, J, D)", last=self.dims)
         if context.shape[1] != self.num_joints:
             raise ValueError(f"context: expected (R, {self.num_joints}, {self.dims}), got {tuple(context.shape)}")
@@ -493,6 +549,14 @@ class GrabNetRefiner(nn.Module):
                     raise ValueError(f"bps_index: expected {R} rows like context, got {bps_index.shape[0]}")
             elif bps.shape[0] != R:
                 raise ValueError(f"bps: expected {R} rows like context, got {bps.shape[0]}")
+        if bps_products is not None:
+            if not self.bps_size:
+                raise ValueError("bps_products: given, but this refiner has no BPS input (bps_size = 0)")
+            width = sum(b.fc1.out_features + b.fc2.out_features for b in (self.block1, self.block2))
+            check_dims("bps_products", bps_products, 2, "(U, X)")
+            if tuple(bps_products.shape) != (bps.shape[0], width):
+                raise ValueError(f"bps_products: expected ({bps.shape[0]}, {width}), a row per row of bps, "
+                                 f"got {tuple(bps_products.shape)}")
         check_long("side", side, 1, "(R,)")
         if side.shape[0] != R:
             raise ValueError(f"side: expected {R} rows like context, got {side.shape[0]}")

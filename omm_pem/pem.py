@@ -156,6 +156,7 @@ class PoseEnsembleModule(nn.Module):
         - bps: (B, N, P), or (B', N, P) with ``bps_index``
         - bps_index: (B,) long in [0, B') or None: row b uses ``bps[bps_index[b]]``, so rows that
           share objects (the frames of one window) share one BPS and Φ's products with it
+        - bps_products: (B', N, X) or None, evaluation only: :meth:`bps_products` of ``bps``
         - contact_override: (B, S) long in [0, N] (N = no contact), the "w/ GT" selection
         - output: :class:`PEMOutput`
 
@@ -226,13 +227,17 @@ class PoseEnsembleModule(nn.Module):
         contact_override: torch.Tensor | None = None,
         selected_only: bool | None = None,
         bps_index: torch.Tensor | None = None,
+        bps_products: torch.Tensor | None = None,
     ) -> PEMOutput:
         """Decode, classify contact, refine and select; see the class docstring for shapes.
 
         ``selected_only`` defaults to ``not self.training and self.selected_in_eval``: Φ then runs
-        for the selected object of each side only, and ``refined`` is None.
+        for the selected object of each side only, and ``refined`` is None. ``bps_products``
+        (evaluation only) is :meth:`bps_products` of ``bps``, for a caller that refines with the
+        same BPS over many calls (a rollout).
         """
-        self._check(features, labels, objects, object_mask, sides, base_pose, contact_override, bps, bps_index)
+        self._check(features, labels, objects, object_mask, sides, base_pose, contact_override, bps, bps_index,
+                    bps_products)  # fmt: skip
         if base_pose is None:
             base_pose, base_fingers = self.decode(features[:, -1], previous_pose, previous_fingers)
         context = base_pose if context_pose is None else context_pose
@@ -244,10 +249,10 @@ class PoseEnsembleModule(nn.Module):
         if selected_only:
             refined_all = None
             chosen = beta.argmax(-1)  # (B, S)
-            arms = self._refine_selected(context, objects, bps, sides, chosen, bps_index)
+            arms = self._refine_selected(context, objects, bps, sides, chosen, bps_index, bps_products)
             arms = torch.where((chosen < N)[..., None], arms, 0.0)  # (B, S, A·D + F)
         else:
-            refined_all = self.refine_all(context, objects, bps, sides, object_mask, bps_index)  # (B, S, N, ·)
+            refined_all = self.refine_all(context, objects, bps, sides, object_mask, bps_index, bps_products)
             arms = torch.einsum("bsn,bsna->bsa", beta[..., :N], refined_all)
         exact = selected_only or not self.training or contact_override is not None
         pose, fingers = base_pose, base_fingers
@@ -278,6 +283,24 @@ class PoseEnsembleModule(nn.Module):
                 fingers = fingers + previous_fingers
         return pose, fingers
 
+    def bps_products(self, bps: torch.Tensor | None) -> torch.Tensor | None:
+        """Φ's products with each object's BPS that stay the same over a rollout, (B', N, X), for
+        :meth:`forward`'s ``bps_products``: taken once before the rollout, they spare every step the
+        BPS columns of Φ's first products (:meth:`GrabNetRefiner.bps_products`).
+
+        Args:
+            bps (Tensor | None): (B', N, P), as passed to :meth:`forward`.
+
+        Returns:
+            Tensor | None: None where they cannot stand in for the BPS: training, gradients, no
+            BPS, or Φ's folding off.
+        """
+        if bps is None:
+            return None
+        check_dims("bps", bps, 3, "(B, N, P)", last=self.bps_size)
+        products = self.refiner.bps_products(bps.flatten(0, 1))
+        return None if products is None else products.view(*bps.shape[:2], -1)
+
     def select(self, logits: torch.Tensor, contact_override: torch.Tensor | None = None) -> torch.Tensor:
         """β̂: straight-through Gumbel-Softmax in training, argmax in evaluation, or the override."""
         if contact_override is not None:
@@ -294,6 +317,7 @@ class PoseEnsembleModule(nn.Module):
         sides: torch.Tensor,
         object_mask: torch.Tensor,
         bps_index: torch.Tensor | None = None,
+        bps_products: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Φ for every (side, object) pair in one batched call, (B, S, N, A·D + F).
 
@@ -322,8 +346,10 @@ class PoseEnsembleModule(nn.Module):
                 bps_rows, table_index = bps.flatten(0, 1), windows * N + n_idx  # (B'·N, P), (rows,)
             else:
                 bps_rows = bps[windows, n_idx]  # (rows, P)
+                bps_products = None if bps_products is None else bps_products[windows, n_idx]
         refined = self.refiner(
-            context[b_idx], objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index
+            context[b_idx], objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index,
+            bps_products=_table(bps_products, self.bps_table),
         )
         if pack:
             out = out.index_copy(0, keep, refined)
@@ -331,7 +357,7 @@ class PoseEnsembleModule(nn.Module):
             out = torch.where(rows[:, None], refined, 0.0)
         return out.view(B, S, N, -1)
 
-    def _refine_selected(self, context, objects, bps, sides, chosen, bps_index) -> torch.Tensor:
+    def _refine_selected(self, context, objects, bps, sides, chosen, bps_index, bps_products=None) -> torch.Tensor:
         B, S = chosen.shape
         N = objects.shape[1]
         b_idx = torch.arange(B, device=chosen.device).view(B, 1).expand(B, S).reshape(-1)
@@ -343,7 +369,9 @@ class PoseEnsembleModule(nn.Module):
                 bps, rows = bps.flatten(0, 1), windows * N + n_idx
             else:
                 bps = bps[windows, n_idx]  # (B·S, P)
-        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=rows)
+                bps_products = None if bps_products is None else bps_products[windows, n_idx]
+        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=rows,
+                               bps_products=_table(bps_products, self.bps_table))  # fmt: skip
         return refined.view(B, S, -1)
 
     def _apply_side(self, pose, fingers, side, arm, no_contact, exact):
@@ -367,7 +395,7 @@ class PoseEnsembleModule(nn.Module):
         return pose, fingers
 
     def _check(self, features, labels, objects, object_mask, sides, base_pose, contact_override, bps=None,
-               bps_index=None):
+               bps_index=None, bps_products=None):
         check_dims("features", features, 3, "(B, N+1, F)", last=self.feature_dim)
         check_dims("labels", labels, 3, "(B, N+1, L)", last=self.label_dim)
         check_dims("objects", objects, 4, "(B, N, K, D)", last=self.dims)
@@ -396,7 +424,19 @@ class PoseEnsembleModule(nn.Module):
                 raise ValueError(f"bps_index: expected B = {B} rows like object_mask, got {tuple(bps_index.shape)}")
             if bps is None:
                 raise ValueError("bps_index: given, but bps is None")
+        if bps_products is not None:
+            if bps is None:
+                raise ValueError("bps_products: given, but bps is None")
+            check_dims("bps_products", bps_products, 3, "(B', N, X)")
+            if bps_products.shape[:2] != bps.shape[:2]:
+                raise ValueError(f"bps_products: expected {tuple(bps.shape[:2])} + (X,) like bps, "
+                                 f"got {tuple(bps_products.shape)}")
         if contact_override is not None and contact_override.shape != sides.shape:
             raise ValueError(
                 f"contact_override: expected shape {tuple(sides.shape)} like sides, got {tuple(contact_override.shape)}"
             )
+
+
+def _table(bps_products: torch.Tensor | None, table: bool) -> torch.Tensor | None:
+    """(B', N, X) products as Φ's (B'·N, X) table rows, or the gathered (rows, X) as they are."""
+    return bps_products.flatten(0, 1) if bps_products is not None and table else bps_products

@@ -130,10 +130,13 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
     assert f"{result['infer_b1_ms']:.1f} ms" in text and "compiled" not in rows[0][1]  # --quick: not compiled
     compiled = {**result, "infer_b1_compiled_ms": 2.0, "infer_b1_compiled_eager_ms": 6.0, "infer_b1_compile_s": 90.0,
+                "infer_b1_compiled_per_step_ms": 3.0, "infer_b1_compile_per_step_s": 30.0,
                 "infer_b1_compiled_max_abs_diff": 1e-6, "infer_b1_compiled_mode": "default"}
     assert page.targets(compiled)[0][1:] == (f"{result['infer_b1_ms']:.1f} ms eager, 2.0 ms compiled",
                                              "authors: 40 ms", True)
     assert "(3.00x)" in page.render_page(compiled) and "(3.00x)" in bench.format_report(compiled)
+    assert "(`unroll=False`) took 3.00 ms (1.50x the unrolled graph's time)" in page.render_page(compiled)
+    assert "one graph per rollout step 3.00 ms" in bench.format_report(compiled)
     assert "float32 rounding of fused kernels" in page.render_page(compiled)
     wrong = {**compiled, "infer_b1_compiled_max_abs_diff": 23.2}  # what a miscompiled graph gave
     assert "more than float32 rounding explains" in page.render_page(wrong)

@@ -1,6 +1,6 @@
 """CompiledForecaster: the compiled forward pass equals the eager one, and stationary objects stay
-bit for bit still through it. One module-scoped compile of a tiny model (``mode="default"``, the
-fast-compiling mode) serves every test that runs it."""
+bit for bit still through it. A module-scoped compile of a tiny model (``mode="default"``, the
+fast-compiling mode), unrolled and per step, serves every test that runs it."""
 
 from __future__ import annotations
 
@@ -21,12 +21,14 @@ def _batch(cfg: ForecasterConfig, B: int = 2, seed: int = 0):
                         future=cfg.future, fingers=cfg.fingers, min_objects=2, seed=seed)
 
 
-@pytest.fixture(scope="module")
-def models():
+@pytest.fixture(scope="module", params=[True, False], ids=["unrolled", "per-step"])
+def models(request):
+    """The tiny model and its compiled copy: the forecasting stage in one graph (the default) or one
+    graph per rollout step."""
     torch.manual_seed(0)
     cfg = ForecasterConfig(**TINY)
     model = BimanualForecaster(cfg).eval()
-    return model, CompiledForecaster(model, mode="default")
+    return model, CompiledForecaster(model, mode="default", unroll=request.param)
 
 
 def _close(a: torch.Tensor | None, b: torch.Tensor | None) -> bool:
@@ -147,3 +149,32 @@ def test_the_contact_classifier_compiles_right_with_the_default_mode_and_frozen_
         want = classifier(features, labels, sides, mask)
     assert torch.equal(torch.isinf(got), torch.isinf(want))
     assert torch.allclose(got.nan_to_num(0.0, neginf=0.0), want.nan_to_num(0.0, neginf=0.0), rtol=1e-4, atol=1e-5)
+
+
+def test_the_refiner_compiles_right_with_the_default_mode_and_frozen_weights():
+    """The same defect with a row slice: TorchInductor's template (torch 2.13, max-autotune, frozen
+    weights) read ``w[P:]``, the condition rows of Φ's folded first weight, from ``w``'s first rows.
+    A rollout step takes Φ's BPS products once and multiplies the condition columns alone, so the
+    folded weights keep those rows as a tensor of their own. Φ alone, both ways (from the BPS and
+    from its products), compiled in the wrapper's default mode, equals the eager Φ."""
+    import inspect
+
+    from omm_pem import GrabNetRefiner, Skeleton
+
+    mode = inspect.signature(CompiledForecaster).parameters["mode"].default
+    torch.manual_seed(0)
+    phi = GrabNetRefiner(53, 3, 4, Skeleton.kit_mmm().arm_index, bps_size=16, fingers=19, hidden=16, width=16)
+    phi = phi.eval().requires_grad_(False)
+    context, markers = torch.randn(2, 53, 3) * 30, torch.randn(2, 4, 3) * 10 + 40
+    table, side, index = torch.rand(3, 16), torch.tensor([0, 1]), torch.tensor([2, 0])
+
+    def refine(context, markers, table, side, index, products):
+        return phi(context, markers, table, side, bps_index=index, bps_products=products)
+
+    with torch.no_grad(), torch._inductor.config.patch(freezing=True):
+        products = phi.bps_products(table)
+        compiled = torch.compile(refine, mode=mode, dynamic=False)
+        for given in (products, None):
+            got = compiled(context, markers, table, side, index, given)
+            want = refine(context, markers, table, side, index, given)
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)

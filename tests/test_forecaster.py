@@ -166,3 +166,25 @@ def test_memory_switches_give_the_same_training_step():
         torch.testing.assert_close(lean_grads[name], grads[name], rtol=1e-4, atol=1e-6, msg=name)
     for name in buffers:
         torch.testing.assert_close(lean_buffers[name], buffers[name], msg=name)
+
+
+@pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
+def test_an_eval_rollout_takes_the_refiners_bps_products_once(mode):
+    """Φ's products with the BPS are the same at every rollout step: the forecast takes them once
+    (``bps_products``), under ``no_grad`` and under ``inference_mode`` alike, and forecasts what Φ
+    computed from the BPS at every step forecasts (its folding off: the plain path)."""
+    cfg = tiny(future=6)
+    model = BimanualForecaster(cfg).eval()
+    batch = tiny_batch(cfg, B=2, seed=4)
+    refiner = model.fc_heads.pem.refiner
+    calls = []
+    take = refiner._table_products
+    refiner._table_products = lambda *a: calls.append(a[0].shape) or take(*a)
+    context = torch.no_grad() if mode == "no_grad" else torch.inference_mode()
+    with context:
+        out = model(batch).forecast
+        refiner.fold_in_eval = False
+        want = model(batch).forecast
+    assert calls == [(2 * cfg.num_objects, cfg.bps_size)]  # one table of every window's objects
+    for name in ("human", "objects", "fingers"):
+        torch.testing.assert_close(getattr(out, name), getattr(want, name), rtol=1e-5, atol=1e-4)

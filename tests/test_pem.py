@@ -251,3 +251,49 @@ def test_bps_index_is_checked():
         pem(**kw, bps=torch.rand(1, N, P), bps_index=torch.zeros(2))
     with pytest.raises(ValueError, match=r"bps: expected \(2, 3, P\) like object_mask, got \(1, 3, 16\)"):
         pem(**kw, bps=torch.rand(1, N, P))
+
+
+@settings(max_examples=10, deadline=None)
+@given(pem_inputs(), st.booleans(), st.booleans(), st.booleans())
+def test_bps_products_taken_once_give_the_pose_of_the_bps(args, table, selected, inference):
+    """A rollout may take Φ's products with each object's BPS once (``bps_products``) and pass
+    them at every step: in evaluation, with or without a BPS table, for the selected object or
+    every object, under ``no_grad`` or ``inference_mode``, the pose and the refined candidates
+    are those computed from the BPS itself."""
+    pem = make_pem(seed=3, bps_table=table).eval()
+    context = torch.inference_mode() if inference else torch.no_grad()
+    with context:
+        products = pem.bps_products(args["bps"])
+        B, N = args["object_mask"].shape
+        assert products.shape == (B, N, 2 * (16 + 16))
+        out = pem(**args, selected_only=selected, bps_products=products)
+        want = pem(**args, selected_only=selected)
+    torch.testing.assert_close(out.pose, want.pose, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(out.fingers, want.fingers, rtol=1e-5, atol=1e-4)
+    if not selected:
+        torch.testing.assert_close(out.refined, want.refined, rtol=1e-5, atol=1e-4)
+
+
+def test_bps_products_exist_in_evaluation_only_and_are_checked():
+    """Where Φ cannot fold its BatchNorms (training, gradients) there are no products to take, and
+    passing some is an error that says so; products of the wrong shape are named."""
+    pem = make_pem()
+    B, N = 2, 3
+    bps = torch.rand(B, N, P)
+    kw = dict(features=torch.randn(B, N + 1, FEAT), labels=torch.randn(B, N + 1, LAB),
+              objects=torch.randn(B, N, K, D), object_mask=torch.ones(B, N, dtype=torch.bool),
+              sides=torch.tensor([[0, 1]] * B), bps=bps)
+    assert pem.bps_products(bps) is None  # training
+    pem.eval()
+    assert pem.bps_products(bps) is None  # gradients on
+    assert pem.bps_products(None) is None
+    with torch.no_grad():
+        products = pem.bps_products(bps)
+        with pytest.raises(ValueError, match=r"bps_products: expected \(2, 3\) \+ \(X,\) like bps, got \(1, 3, 64\)"):
+            pem(**kw, bps_products=products[:1])
+        with pytest.raises(ValueError, match=r"bps_products: expected \(6, 64\), a row per row of bps, got \(6, 60\)"):
+            pem(**kw, bps_products=products[..., :60])
+        with pytest.raises(ValueError, match="bps_products: given, but bps is None"):
+            pem(**{**kw, "bps": None}, bps_products=products)
+    with pytest.raises(ValueError, match="bps_products: only in evaluation without gradients"):
+        pem(**kw, bps_products=products)

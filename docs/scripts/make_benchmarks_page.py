@@ -77,6 +77,21 @@ def _rounding(diff: float) -> str:
             "something else; look before trusting its times")
 
 
+def _compiled_paragraph(b: dict) -> str:
+    """How the compiled models were timed, what compiling took, and how far they are from eager."""
+    text = (f"The compiled model was timed in alternation with the eager one on the same new data: "
+            f"{b['infer_b1_compiled_ms']:.2f} against {b['infer_b1_compiled_eager_ms']:.2f} ms "
+            f"({b['infer_b1_compiled_eager_ms'] / b['infer_b1_compiled_ms']:.2f}x). Its first call, which "
+            f"compiles, took {b['infer_b1_compile_s']:.0f} s")
+    if b.get("infer_b1_compiled_per_step_ms") is not None:
+        per_step = b["infer_b1_compiled_per_step_ms"]
+        text += (f". Timed in the same turns, the same model compiled with one graph per rollout step "
+                 f"(`unroll=False`) took {per_step:.2f} ms ({per_step / b['infer_b1_compiled_ms']:.2f}x the "
+                 f"unrolled graph's time), and its first call {b['infer_b1_compile_per_step_s']:.0f} s")
+    diff = b["infer_b1_compiled_max_abs_diff"]
+    return text + f"; the compiled forecasts differed from the eager ones by at most {diff:.1e}{_rounding(diff)}."
+
+
 def weight_reading(b: dict) -> str:
     """The batch-1 paragraph: the weights a forecast reads against the rate this machine reads memory."""
     mb, rate = b["infer_b1_weight_mb"], b["stream_read_gb_per_s"]
@@ -175,13 +190,11 @@ def render_page(b: dict, notes: str | None = None) -> str:
               *([f"| 1, compiled (`CompiledForecaster`, `{b['infer_b1_compiled_mode']}`) | "
                  f"{b['infer_b1_compiled_ms']:.1f} ms | {1e3 / b['infer_b1_compiled_ms']:.1f} | |"]
                 if b.get("infer_b1_compiled_ms") is not None else []),
+              *([f"| 1, compiled one graph per rollout step (`unroll=False`) | "
+                 f"{b['infer_b1_compiled_per_step_ms']:.1f} ms | {1e3 / b['infer_b1_compiled_per_step_ms']:.1f} | |"]
+                if b.get("infer_b1_compiled_per_step_ms") is not None else []),
               "", "Full reconstruction (10 observed frames) and 20-step autoregressive forecast, evaluation mode.",
-              *(["", f"The compiled model was timed in alternation with the eager one on the same new data: "
-                 f"{b['infer_b1_compiled_ms']:.2f} against {b['infer_b1_compiled_eager_ms']:.2f} ms "
-                 f"({b['infer_b1_compiled_eager_ms'] / b['infer_b1_compiled_ms']:.2f}x). Its first call, which "
-                 f"compiles, took {b['infer_b1_compile_s']:.0f} s; its forecasts differed from the eager ones by "
-                 f"at most {b['infer_b1_compiled_max_abs_diff']:.1e}{_rounding(b['infer_b1_compiled_max_abs_diff'])}."]
-                if b.get("infer_b1_compiled_ms") is not None else []),
+              *(["", _compiled_paragraph(b)] if b.get("infer_b1_compiled_ms") is not None else []),
               *(["", weight_reading(b)] if "infer_b1_weight_mb" in b else []),
               "", "## Fast paths against the plain paths they replace", "",
               "Measured in the same run on the same inputs; each fast path is a switch and is tested for equality "

@@ -6,26 +6,34 @@ N + 1 rows. In eager PyTorch such a step is hundreds of separate operators, and 
 (a handful of rows against a 256 × 768 weight) are dominated by per-call overhead and by the BLAS
 library packing the weights at every call.
 
-This wrapper compiles three pieces with TorchInductor (``torch.compile``), each into one graph:
-the reconstruction stage, the encoding of the bimanual past, and one rollout step (called T2
-times). With the default ``mode="max-autotune-no-cudagraphs"`` and ``freeze=True``, Inductor
-treats the weights as constants: it folds Φ's BatchNorms into its products at compile time, fuses
-the element-wise work of a step into a few kernels, and on a CPU may pick its own small-matrix
-kernels over prepacked weights where it measures them faster. With ``cpp_wrapper=True`` each graph
-is called through generated C++ rather than Python, which shortens the T2 calls of a rollout.
+This wrapper compiles the model with TorchInductor (``torch.compile``). By default
+(``unroll=True``) the whole forward pass becomes one graph: the reconstruction, the encoding of
+the bimanual past and the T2 rollout steps, unrolled, so that a forecast is one graph call and no
+Python runs between its steps. With ``unroll=False`` it compiles three pieces instead: the
+reconstruction, the encoding of the past, and one rollout step, which the eager loop calls T2
+times; they compile in less time, but each of the T2 + 2 calls costs its guard checks and its call
+(``omm-pem bench`` times both; see docs/benchmarks.md). With the default
+``mode="max-autotune-no-cudagraphs"`` and ``freeze=True``, Inductor treats the weights as
+constants: it folds Φ's BatchNorms into its products at compile time, fuses the element-wise work
+of a step into a few kernels, and on a CPU may pick its own small-matrix kernels over prepacked
+weights where it measures them faster. With ``cpp_wrapper=True`` each graph runs its kernels from
+generated C++ rather than Python. Φ's products with the BPS, the same at every step, are taken
+once per forecast (``GrabNetRefiner.bps_products``).
 
 **What stays the same.** The forward pass is :meth:`BimanualForecaster.forward` itself, run on
-a private copy of the model whose ``reconstruct``, ``encode_past`` and ``rollout_step`` are the
-compiled graphs; the outputs have the same fields and shapes and equal the eager ones to float32
-rounding (fused kernels may sum in another order; tested). The OMM's guarantee is untouched: its hard gate is a
-selection, so an object whose α rounds to 0 keeps its pose bit for bit over the rollout (tested).
+a private copy of the model and compiled (whole, or its ``reconstruct``, ``encode_past`` and
+``rollout_step``); the outputs have the same fields and shapes and equal the eager ones to float32
+rounding (fused kernels may sum in another order; tested). The OMM's guarantee is untouched: its
+hard gate is a selection, so an object whose α rounds to 0 keeps its pose bit for bit over the
+rollout (tested).
 
 **What to know.**
 
 - The weights are those of the model when the wrapper was made (it keeps a copy); after training
   further or loading other weights, make a new one.
 - Each new input shape (batch size, object slots, window lengths) compiles once, on its first call;
-  with autotuning that takes minutes at KIT MoCap sizes. Inductor keeps its results in its on-disk
+  with autotuning that takes minutes at KIT MoCap sizes (on a 2-core CPU about 5 min, or 1.5–2
+  min with ``unroll=False``). Inductor keeps its results in its on-disk
   cache, so a later process compiles faster. On a CPU Inductor needs a C++ compiler (``g++`` or
   ``clang++``).
 - Evaluation only: no gradients, BatchNorm running statistics, argmax contact selection.
@@ -45,7 +53,7 @@ import copy
 import torch
 
 from ..data.batch import Batch
-from .forecaster import BimanualForecaster
+from .forecaster import PAST_CHOICES, BimanualForecaster
 from .output import ForecastOutput
 
 __all__ = ["CompiledForecaster", "COMPILE_MODES"]
@@ -66,15 +74,19 @@ class CompiledForecaster:
         freeze (bool): let Inductor treat the weights as constants (``torch._inductor.config.freezing``).
             Default True.
         cpp_wrapper (bool): let Inductor call each graph's kernels from generated C++ instead of
-            Python (``torch._inductor.config.cpp_wrapper``): less overhead per call, which matters
+            Python (``torch._inductor.config.cpp_wrapper``): less overhead per kernel, which matters
             for a rollout of many small steps, at about twice the compile time. Default True.
+        unroll (bool): compile the whole forward pass as one graph, the T2 rollout steps
+            unrolled (default), or the reconstruction, the encoding of the past and one rollout
+            step as graphs of their own (False: faster to compile, slower to run).
 
     Call it like the model in evaluation mode: ``fast(batch, past=..., ground_truth_labels=...)``
     returns a :class:`ForecastOutput`.
 
     Attributes:
-        model (BimanualForecaster): the private copy whose ``reconstruct``, ``encode_past`` and
-            ``rollout_step`` are the compiled graphs; read it, do not train or change it.
+        model (BimanualForecaster): the private copy whose ``forward`` (with ``unroll=False``:
+            ``reconstruct``, ``encode_past`` and ``rollout_step``) is compiled; read it, do not
+            train or change it.
     """
 
     def __init__(
@@ -83,21 +95,26 @@ class CompiledForecaster:
         mode: str = "max-autotune-no-cudagraphs",
         freeze: bool = True,
         cpp_wrapper: bool = True,
+        unroll: bool = True,
     ) -> None:
         if not isinstance(model, BimanualForecaster):
             raise TypeError(f"model: expected a BimanualForecaster, got {type(model).__name__}")
         if mode not in COMPILE_MODES:
             raise ValueError(f"mode: expected one of {COMPILE_MODES}, got {mode!r}")
-        self.mode, self.freeze, self.cpp_wrapper = mode, bool(freeze), bool(cpp_wrapper)
+        self.mode, self.freeze, self.cpp_wrapper, self.unroll = mode, bool(freeze), bool(cpp_wrapper), bool(unroll)
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
-        # Static shapes: F_dec runs every slot, so that the (eager) rollout loop does not pass the step's
-        # graph the rows of the real nodes, whose number changes with the data and would compile a
-        # graph for each. (Inside a compiled graph the GRUs run every slot anyway: packed_rows.)
-        self.model.fc_gru.pack_nodes = False
-        # Instance attributes shadow the methods that forward() calls: the copy runs its own forward
-        # pass with the compiled graphs in their place.
+        # Instance attributes shadow the methods of the copy: it runs its own forward pass, compiled
+        # or with the compiled graphs in place of the methods it calls. Inside a graph the GRUs run
+        # every slot (packed_rows), so that shapes stay static.
+        if self.unroll:  # TorchDynamo traces forecast()'s loop: the T2 steps unrolled in one graph
+            self.model.forward = torch.compile(self.model.forward, mode=mode, dynamic=False)
+            return
         if not model.config.bimanual_input:
             self.model.reconstruct = torch.compile(self.model.reconstruct, mode=mode, dynamic=False)
+        # Static shapes: F_dec runs every slot, so that the (eager) rollout loop does not pass the step's
+        # graph the rows of the real nodes, whose number changes with the data and would compile a
+        # graph for each.
+        self.model.fc_gru.pack_nodes = False
         self.model.encode_past = torch.compile(self.model.encode_past, mode=mode, dynamic=False)
         step = torch.compile(self.model.rollout_step, mode=mode, dynamic=False)
 
@@ -120,9 +137,12 @@ class CompiledForecaster:
         """Reconstruct and forecast, as ``model.eval()(batch, ...)`` does."""
         if not isinstance(batch, Batch):
             raise TypeError(f"batch: expected a Batch, got {type(batch).__name__}")
-        device = next(self.model.parameters()).device  # past and the sizes are checked by forward()
+        device = next(self.model.parameters()).device
         if batch.human.device != device:
             raise ValueError(f"batch: on {batch.human.device}, but the compiled model is on {device}")
+        if past not in PAST_CHOICES:
+            raise ValueError(f"past: expected one of {PAST_CHOICES}, got {past!r}")
+        self.model._check(batch)  # before any compiling: a batch of other sizes is refused at once
         with self._settings(), torch.no_grad():
             try:
                 return self.model(batch, past=past, ground_truth_labels=ground_truth_labels)

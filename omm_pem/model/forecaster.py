@@ -201,6 +201,7 @@ class BimanualForecaster(nn.Module):
             return _stage_output(out, B, T2, sides)
         h = self.encode_past(human, fingers, objects, labels, node_mask)
         rows = self.fc_gru.packed_rows(node_mask)  # the real nodes once, not per step
+        products = self.fc_heads.bps_products(batch.bps)  # Φ's products with the BPS, once (evaluation)
         previous = (human[:, -1], None if fingers is None else fingers[:, -1], objects[:, -1])
         steps: list[HeadOutput] = []
         for k in range(T2):
@@ -210,7 +211,7 @@ class BimanualForecaster(nn.Module):
                 alpha_override=None if motion is None else motion[:, k],
                 contact_override=None if contact is None else contact[:, k],
                 refiner_objects=fut_x[:, k] if teacher_forcing or self.training else None,
-                advance=not (teacher_forcing or last),
+                advance=not (teacher_forcing or last), bps_products=products,
             )  # fmt: skip
             steps.append(out)
             if teacher_forcing:
@@ -247,6 +248,7 @@ class BimanualForecaster(nn.Module):
         contact_override: torch.Tensor | None = None,
         refiner_objects: torch.Tensor | None = None,
         advance: bool = True,
+        bps_products: torch.Tensor | None = None,
     ) -> tuple[HeadOutput, torch.Tensor]:
         """One step of the forecast rollout (eqs. 9–17): decode a frame from F_dec's state and the
         previous frame, then, with ``advance``, feed the decoded frame back (eq. 9).
@@ -265,6 +267,8 @@ class BimanualForecaster(nn.Module):
             contact_override (Tensor | None): as for the stage heads (the "w/ GT" contacts).
             refiner_objects (Tensor | None): as for the stage heads (the objects Φ conditions on).
             advance (bool): also compute the next state; False returns ``h`` itself.
+            bps_products (Tensor | None): ``fc_heads.bps_products(bps)``, the same at every step
+                (evaluation): Φ then takes its BPS columns' products from it instead of the BPS.
 
         Returns:
             tuple[HeadOutput, Tensor]: the decoded frame and the next state (B, N+1, H).
@@ -273,7 +277,7 @@ class BimanualForecaster(nn.Module):
         out = self.fc_heads(
             h, labels, entity_labels, mask, sides, prev_x, previous_pose=prev_h, previous_fingers=prev_f,
             refiner_objects=refiner_objects, bps=bps, alpha_override=alpha_override,
-            contact_override=contact_override,
+            contact_override=contact_override, bps_products=bps_products,
         )  # fmt: skip
         if advance:
             h = self.advance(h, (out.human, out.fingers, out.objects), labels, node_mask, rows)

@@ -84,6 +84,7 @@ class StageHeads(nn.Module):
         contact_override: torch.Tensor | None = None,
         observed_pose: torch.Tensor | None = None,
         observed_fingers: torch.Tensor | None = None,
+        bps_products: torch.Tensor | None = None,
     ) -> HeadOutput:
         """Decode one step for R rows.
 
@@ -102,6 +103,7 @@ class StageHeads(nn.Module):
             observed_pose, observed_fingers (Tensor | None): reconstruction only: ȳ, whose joints
                 outside the masked arm ``sides[:, 0]`` are kept (eq. 8's ``y ∘ m_s``); Ψ supplies
                 that arm only.
+            bps_products (Tensor | None): :meth:`bps_products` of ``bps``, taken once for a rollout.
         """
         c = self.config
         N = object_mask.shape[1]
@@ -131,7 +133,7 @@ class StageHeads(nn.Module):
         pem = self.pem(
             g, entity_labels, omm.pose if refiner_objects is None else refiner_objects, object_mask,
             sides, base_pose=base, base_fingers=base_fingers, context_pose=context_pose, bps=bps,
-            contact_override=contact_override, bps_index=bps_index,
+            contact_override=contact_override, bps_index=bps_index, bps_products=bps_products,
         )  # fmt: skip
         return HeadOutput(
             human=pem.pose, objects=omm.pose, human_base=psi,
@@ -139,6 +141,12 @@ class StageHeads(nn.Module):
             alpha=omm.alpha, alpha_logit=omm.alpha_logit, contact_logits=pem.contact_logits,
             beta=pem.beta, refined=pem.refined,
         )  # fmt: skip
+
+    def bps_products(self, bps: torch.Tensor | None) -> torch.Tensor | None:
+        """The PEM's products with each object's BPS that a rollout reuses at every step
+        (:meth:`PoseEnsembleModule.bps_products`); None for the plain heads, in training or
+        without a BPS."""
+        return self.pem.bps_products(bps) if self.use_modules else None
 
 
 def keep_observed(
