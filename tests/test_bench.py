@@ -200,9 +200,9 @@ def test_inference_is_measured_on_new_data_each_call():
     assert measured["flops_per_sample"] == first.get_total_flops() / 2
 
 
-def test_compiled_inference_times_both_paths_in_alternation_on_new_data(monkeypatch):
+def test_compiled_inference_times_every_path_in_turn_on_new_data(monkeypatch):
     """The bookkeeping of the compiled measurement, with the eager model standing in for the
-    compiled one (compiling itself is tested in test_compiled.py)."""
+    compiled ones, unrolled and per step (compiling itself is tested in test_compiled.py)."""
     import torch
 
     from omm_pem import model as model_package
@@ -210,16 +210,18 @@ def test_compiled_inference_times_both_paths_in_alternation_on_new_data(monkeypa
     calls = []
 
     class Standin:
-        def __init__(self, model, mode):
-            self.model, self.mode = model, mode
+        def __init__(self, model, mode, unroll):
+            self.model, self.mode, self.unroll = model, mode, unroll
 
         def __call__(self, batch):
-            calls.append(batch.bps.data_ptr())
+            calls.append((self.unroll, batch.bps.data_ptr()))
             with torch.no_grad():
                 return self.model(batch)
 
     monkeypatch.setattr(model_package, "CompiledForecaster", Standin)
     measured = bench.compiled_inference(1, torch.device("cpu"), repeats=3, warmup=1, mode="default", **TINY)
     assert measured["mode"] == "default" and measured["max_abs_diff"] == 0.0  # the same eager model
-    assert measured["seconds"] > 0 and measured["eager_seconds"] > 0 and measured["compile_s"] > 0
-    assert len(calls) == 1 + 4 and len(set(calls[1:])) == 4  # the first call, then new data each time
+    for key in ("seconds", "per_step_seconds", "eager_seconds", "compile_s", "per_step_compile_s"):
+        assert measured[key] > 0, key
+    assert [unroll for unroll, _ in calls] == [True, False] + [True, False] * 4  # first calls, then in turn
+    assert len({ptr for _, ptr in calls[2:]}) == 8  # new data each time
