@@ -33,8 +33,9 @@ rollout (tested).
   further or loading other weights, make a new one.
 - Each new input shape (batch size, object slots, window lengths) compiles once, on its first call;
   with autotuning that takes minutes at KIT MoCap sizes (on a 2-core CPU about 5 min, or 1.5–2
-  min with ``unroll=False``). Inductor keeps its results in its on-disk
-  cache, so a later process compiles faster. On a CPU Inductor needs a C++ compiler (``g++`` or
+  min with ``unroll=False``). Inductor keeps its autotuning results on disk, but a later process
+  compiles the graphs again: measured there, a second process took nearly as long (277 against
+  297 s for the same unrolled graphs). On a CPU Inductor needs a C++ compiler (``g++`` or
   ``clang++``).
 - Evaluation only: no gradients, BatchNorm running statistics, argmax contact selection.
 
