@@ -79,17 +79,17 @@ def _rounding(diff: float) -> str:
 
 def _compiled_paragraph(b: dict) -> str:
     """How the compiled models were timed, what compiling took, and how far they are from eager."""
-    text = (f"The compiled model was timed in alternation with the eager one on the same new data: "
-            f"{b['infer_b1_compiled_ms']:.2f} against {b['infer_b1_compiled_eager_ms']:.2f} ms "
-            f"({b['infer_b1_compiled_eager_ms'] / b['infer_b1_compiled_ms']:.2f}x). Its first call, which "
-            f"compiles, took {b['infer_b1_compile_s']:.0f} s")
+    fast, eager = b["infer_b1_compiled_ms"], b["infer_b1_compiled_eager_ms"]
+    text = (f"The compiled model (`CompiledForecaster`, the whole forward pass unrolled into one graph) was "
+            f"timed in turn with the eager one on the same new data: {fast:.2f} against {eager:.2f} ms "
+            f"({eager / fast:.2f}x); its first call, which compiles, took {b['infer_b1_compile_s']:.0f} s")
     if b.get("infer_b1_compiled_per_step_ms") is not None:
         per_step = b["infer_b1_compiled_per_step_ms"]
-        text += (f". Timed in the same turns, the same model compiled with one graph per rollout step "
-                 f"(`unroll=False`) took {per_step:.2f} ms ({per_step / b['infer_b1_compiled_ms']:.2f}x the "
-                 f"unrolled graph's time), and its first call {b['infer_b1_compile_per_step_s']:.0f} s")
+        text += (f". In the same turns, the same model compiled with one graph per rollout step "
+                 f"(`unroll=False`) took {per_step:.2f} ms ({per_step / fast:.2f}x the unrolled graph's time), "
+                 f"and its first call {b['infer_b1_compile_per_step_s']:.0f} s")
     diff = b["infer_b1_compiled_max_abs_diff"]
-    return text + f"; the compiled forecasts differed from the eager ones by at most {diff:.1e}{_rounding(diff)}."
+    return text + f". The compiled forecasts differed from the eager ones by at most {diff:.1e}{_rounding(diff)}."
 
 
 def weight_reading(b: dict) -> str:
