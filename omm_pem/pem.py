@@ -342,14 +342,10 @@ class PoseEnsembleModule(nn.Module):
         bps_rows = table_index = None
         if bps is not None:
             windows = b_idx if bps_index is None else bps_index[b_idx]
-            if self.bps_table:
-                bps_rows, table_index = bps.flatten(0, 1), windows * N + n_idx  # (B'·N, P), (rows,)
-            else:
-                bps_rows = bps[windows, n_idx]  # (rows, P)
-                bps_products = None if bps_products is None else bps_products[windows, n_idx]
+            bps_rows, table_index, bps_products = self._bps_for_rows(bps, bps_products, windows, n_idx)
         refined = self.refiner(
             context[b_idx], objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index,
-            bps_products=_table(bps_products, self.bps_table),
+            bps_products=bps_products,
         )
         if pack:
             out = out.index_copy(0, keep, refined)
@@ -365,14 +361,19 @@ class PoseEnsembleModule(nn.Module):
         rows = None
         if bps is not None:
             windows = b_idx if bps_index is None else bps_index[b_idx]
-            if self.bps_table:  # rows of the (B'·N, P) table: Φ can keep its products with it over a rollout
-                bps, rows = bps.flatten(0, 1), windows * N + n_idx
-            else:
-                bps = bps[windows, n_idx]  # (B·S, P)
-                bps_products = None if bps_products is None else bps_products[windows, n_idx]
+            bps, rows, bps_products = self._bps_for_rows(bps, bps_products, windows, n_idx)
         refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=rows,
-                               bps_products=_table(bps_products, self.bps_table))  # fmt: skip
+                               bps_products=bps_products)  # fmt: skip
         return refined.view(B, S, -1)
+
+    def _bps_for_rows(self, bps, bps_products, windows, n_idx):
+        """Φ's BPS input for the rows (window, object): with ``bps_table`` the (B'·N, P) table and
+        each row's index into it (Φ takes its products once per table row, and may keep them over
+        a rollout), else the gathered (rows, P); ``bps_products`` (B', N, X) alike."""
+        if self.bps_table:
+            table = None if bps_products is None else bps_products.flatten(0, 1)
+            return bps.flatten(0, 1), windows * bps.shape[1] + n_idx, table
+        return bps[windows, n_idx], None, None if bps_products is None else bps_products[windows, n_idx]
 
     def _apply_side(self, pose, fingers, side, arm, no_contact, exact):
         """Write the arm of ``side`` (eq. 8): Φ's arm where in contact, the current arm otherwise."""
@@ -436,7 +437,3 @@ class PoseEnsembleModule(nn.Module):
                 f"contact_override: expected shape {tuple(sides.shape)} like sides, got {tuple(contact_override.shape)}"
             )
 
-
-def _table(bps_products: torch.Tensor | None, table: bool) -> torch.Tensor | None:
-    """(B', N, X) products as Φ's (B'·N, X) table rows, or the gathered (rows, X) as they are."""
-    return bps_products.flatten(0, 1) if bps_products is not None and table else bps_products
