@@ -10,9 +10,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   (compiling takes minutes);
 - FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
-- for batch 1, where the matrix products have a few rows and reading their weights is the work,
-  the bytes of weights a forecast's products read (:class:`WeightTraffic`) and the time this
-  machine takes to read that much memory (:func:`stream_rate`, measured in the same run);
+- for batch 1, where the matrix products have a few rows, the bytes of weights a forecast's
+  products read (:class:`WeightTraffic`) and the time this machine takes to read that much memory
+  (:func:`stream_rate`, measured in the same run): a lower bound on the forecast's time;
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
   ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
@@ -283,9 +283,10 @@ def compiled_inference(batch_size: int, device: torch.device, repeats: int, warm
     calls = len(runs) * (warmup + repeats)
     batches = _new_data(batch, calls)
     seconds: dict[str, list[float]] = {name: [] for name in runs}
+    order = list(runs)
     with torch.no_grad():
         for i in range(calls):  # in turn, so that a change in the machine's load hits all of them
-            name = list(runs)[i % len(runs)]
+            name = order[i % len(order)]
             _sync(device)
             t0 = time.perf_counter()
             runs[name](next(batches))

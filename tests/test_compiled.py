@@ -23,8 +23,8 @@ def _batch(cfg: ForecasterConfig, B: int = 2, seed: int = 0):
 
 @pytest.fixture(scope="module", params=[True, False], ids=["unrolled", "per-step"])
 def models(request):
-    """The tiny model and its compiled copy: the forecasting stage in one graph (the default) or one
-    graph per rollout step."""
+    """The tiny model and its compiled copy: the whole forward pass in one graph (the default) or
+    one graph per rollout step."""
     torch.manual_seed(0)
     cfg = ForecasterConfig(**TINY)
     model = BimanualForecaster(cfg).eval()

@@ -54,7 +54,7 @@ import copy
 import torch
 
 from ..data.batch import Batch
-from .forecaster import PAST_CHOICES, BimanualForecaster
+from .forecaster import BimanualForecaster
 from .output import ForecastOutput
 
 __all__ = ["CompiledForecaster", "COMPILE_MODES"]
@@ -141,9 +141,7 @@ class CompiledForecaster:
         device = next(self.model.parameters()).device
         if batch.human.device != device:
             raise ValueError(f"batch: on {batch.human.device}, but the compiled model is on {device}")
-        if past not in PAST_CHOICES:
-            raise ValueError(f"past: expected one of {PAST_CHOICES}, got {past!r}")
-        self.model._check(batch)  # before any compiling: a batch of other sizes is refused at once
+        self.model._check(batch, past)  # before any compiling: bad arguments are refused at once
         with self._settings(), torch.no_grad():
             try:
                 return self.model(batch, past=past, ground_truth_labels=ground_truth_labels)

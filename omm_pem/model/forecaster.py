@@ -127,9 +127,7 @@ class BimanualForecaster(nn.Module):
             ground_truth_labels (bool): drive the OMM and PEM with ``batch.motion`` and
                 ``batch.contact`` (the "w/ GT" row).
         """
-        if past not in PAST_CHOICES:
-            raise ValueError(f"past: expected one of {PAST_CHOICES}, got {past!r}")
-        self._check(batch)
+        self._check(batch, past)
         rec = None if self.config.bimanual_input else self.reconstruct(batch, ground_truth_labels)
         if rec is None or past == "ground_truth":
             human, fingers, objects = batch.past("human"), batch.past("fingers"), batch.past("objects")
@@ -315,7 +313,11 @@ class BimanualForecaster(nn.Module):
     def _node_mask(object_mask: torch.Tensor) -> torch.Tensor:
         return torch.cat([object_mask, object_mask.new_ones(object_mask.shape[0], 1)], dim=1)
 
-    def _check(self, batch: Batch) -> None:
+    def _check(self, batch: Batch, past: str = "reconstruction") -> None:
+        """The arguments of :meth:`forward`: ``past`` one of :data:`PAST_CHOICES`, and a batch of the
+        sizes the model was built for."""
+        if past not in PAST_CHOICES:
+            raise ValueError(f"past: expected one of {PAST_CHOICES}, got {past!r}")
         c = self.config
         J, D = batch.human.shape[-2:]
         N, K = batch.objects.shape[2:4]
