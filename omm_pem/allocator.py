@@ -16,6 +16,16 @@ for every new mapping. Measured with ``omm-pem bench`` (``low_memory_variant``) 
 The setting holds for the whole process, from the call on; the memory already in the heap stays
 there. It is what ``train.malloc_mmap_threshold_mb`` applies at the start of training. With
 another C library (macOS, musl) nothing is changed and the function returns False.
+
+**Huge pages.** Most of that price is page faults: the kernel maps a fresh block 4 kB at a time.
+With transparent huge pages (THP) it maps 2 MB at a time. Where the kernel gives them only to
+memory that asks (``/sys/kernel/mm/transparent_hugepage/enabled`` reads ``madvise``, the common
+default), glibc 2.35 and later asks for them when started with the tunable
+``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``. A tunable is read once, when the process starts, so
+:func:`exec_with_hugepages` starts the process again with it: ``omm-pem train`` does so when
+``train.malloc_mmap_threshold_mb`` is set. Where THP is ``always`` every mapping gets them
+already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets ``glibc.malloc.hugetlb``
+(set it to 0 to opt out), nothing changes.
 """
 
 from __future__ import annotations
@@ -24,14 +34,24 @@ import ctypes
 import ctypes.util
 import functools
 import math
+import os
 import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
-__all__ = ["map_large_blocks", "glibc_malloc", "valid_threshold_mb", "MAX_MMAP_THRESHOLD_MB"]
+__all__ = ["map_large_blocks", "glibc_malloc", "valid_threshold_mb", "MAX_MMAP_THRESHOLD_MB", "hugepage_mode",
+           "hugepage_tunables", "exec_with_hugepages", "HUGEPAGE_TUNABLE"]
 
 #: glibc's largest mmap threshold on 64-bit systems (``DEFAULT_MMAP_THRESHOLD_MAX``, 32 MiB).
 MAX_MMAP_THRESHOLD_MB = 32.0
 
 _M_MMAP_THRESHOLD = -3  # mallopt's parameter number, from glibc's <malloc.h>
+
+#: glibc's tunable (2.35 and later) that makes malloc ask for transparent huge pages
+#: (``madvise(MADV_HUGEPAGE)``) for its heap and its separately mapped blocks.
+HUGEPAGE_TUNABLE = "glibc.malloc.hugetlb"
+
+_THP_ENABLED = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 
 def map_large_blocks(threshold_mb: float) -> bool:
@@ -60,6 +80,64 @@ def valid_threshold_mb(value) -> bool:
     """Whether ``value`` is a threshold :func:`map_large_blocks` takes: a number in (0, 32] MB."""
     return (not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
             and 0 < value <= MAX_MMAP_THRESHOLD_MB)
+
+
+def hugepage_mode(path: Path = _THP_ENABLED) -> str | None:
+    """The kernel's transparent-huge-page mode: ``"always"``, ``"madvise"`` or ``"never"`` (the
+    bracketed word of ``path``), or None where it cannot be read (not Linux, no THP)."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return None
+    start, end = text.find("["), text.find("]")
+    return text[start + 1 : end] if 0 <= start < end else None
+
+
+def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None = None) -> str | None:
+    """The ``GLIBC_TUNABLES`` value that adds ``glibc.malloc.hugetlb=1`` to ``environ``'s, where that
+    would give this process's malloc transparent huge pages it does not have; else None.
+
+    None where the C library is not glibc 2.35 or later, where the kernel's mode (``mode``, default
+    :func:`hugepage_mode`) is not ``"madvise"`` (``"always"`` gives them without asking, ``"never"``
+    not at all), or where ``environ`` (default ``os.environ``) already sets the tunable, to any
+    value: the user's choice stands.
+    """
+    environ = os.environ if environ is None else environ
+    mode = hugepage_mode() if mode is None else mode
+    libc = _glibc()
+    if libc is None or mode != "madvise" or _glibc_version(libc) < (2, 35):
+        return None
+    current = environ.get("GLIBC_TUNABLES", "")
+    if any(item.split("=", 1)[0] == HUGEPAGE_TUNABLE for item in current.split(":")):
+        return None
+    return ":".join(filter(None, (current, f"{HUGEPAGE_TUNABLE}=1")))
+
+
+def exec_with_hugepages(argv: Sequence[str]) -> None:
+    """Start this process again as ``argv`` (``argv[0]``: the executable's path) with
+    :func:`hugepage_tunables` in its environment, where it gives malloc huge pages; otherwise return
+    at once. It says so in one line on stderr. The new process keeps the process id and the rest of
+    the environment, and finds the tunable set, so it does not start again.
+
+    Raises:
+        OSError: the new process could not start (``os.execve``'s error).
+    """
+    value = hugepage_tunables()
+    if value is None:
+        return
+    print(f"starting again with GLIBC_TUNABLES={value} (malloc's transparent huge pages)", file=sys.stderr)
+    for stream in (sys.stdout, sys.stderr):  # exec drops what Python has not written yet
+        stream.flush()
+    os.execve(argv[0], list(argv), {**os.environ, "GLIBC_TUNABLES": value})
+
+
+def _glibc_version(libc: ctypes.CDLL) -> tuple[int, ...]:
+    """glibc's version, e.g. (2, 36); (0,) where it cannot be read."""
+    try:
+        libc.gnu_get_libc_version.restype = ctypes.c_char_p
+        return tuple(int(part) for part in libc.gnu_get_libc_version().decode().split(".")[:2])
+    except (AttributeError, ValueError):
+        return (0,)
 
 
 def glibc_malloc() -> bool:

@@ -19,7 +19,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   (:func:`train_memory`: what was allocated, before the allocator's kept pages), also with the
   memory-for-time switches ``recompute_gru`` and ``recompute_refiner``, and on a CPU with glibc
   with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
-  :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes (with ``--quick``: that setting
+  :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes, which get malloc's huge pages
+  as ``omm-pem train`` would (:func:`omm_pem.allocator.hugepage_tunables`), and, where those
+  change anything, the same setting without them (with ``--quick``: the low-memory setting
   alone, memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
@@ -51,7 +53,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 __all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "stream_rate", "WeightTraffic", "weight_reading",
-           "ROUNDING_TOLERANCE", "data_path", "data_path_fresh_process"]
+           "ROUNDING_TOLERANCE", "data_path", "data_path_fresh_process", "MEMORY_VARIANTS"]
 
 
 #: The largest difference between compiled and eager forecasts (in the data's units) that float32
@@ -401,7 +403,8 @@ LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
 
 
 def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: int = PEAK_STEPS,
-                 malloc_mmap_threshold_mb: float | None = None, **config) -> dict[str, Any]:
+                 malloc_mmap_threshold_mb: float | None = None, malloc_hugepages: bool = True,
+                 **config) -> dict[str, Any]:
     """Peak memory of ``steps`` training steps at ``batch_size``, each of ``runs`` in a fresh process
     (the peak varies by tens to hundreds of MB between processes).
 
@@ -423,20 +426,40 @@ def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: in
     Args:
         malloc_mmap_threshold_mb (float | None): applied in each process before the model is built
             (:func:`omm_pem.allocator.map_large_blocks`), as ``train.malloc_mmap_threshold_mb`` is.
+        malloc_hugepages (bool): with a threshold, start the processes with glibc's huge-page
+            tunable where it changes anything (:func:`omm_pem.allocator.hugepage_tunables`), as
+            ``omm-pem train`` starts itself again; False starts them with it off. Either way the
+            result's ``malloc_hugepages_tunable`` is the ``GLIBC_TUNABLES`` value given to them
+            (None: this process's environment, unchanged).
     """
-    first, live, _ = _train_memory_once(batch_size, device, steps, True, malloc_mmap_threshold_mb, **config)
-    others = [_train_memory_once(batch_size, device, steps, False, malloc_mmap_threshold_mb, **config)
+    env = _allocator_env(malloc_mmap_threshold_mb, malloc_hugepages)
+    first, live, _ = _train_memory_once(batch_size, device, steps, True, malloc_mmap_threshold_mb, env, **config)
+    others = [_train_memory_once(batch_size, device, steps, False, malloc_mmap_threshold_mb, env, **config)
               for _ in range(runs - 1)]
     step_s = [statistics.median(seconds[1:]) for _, _, seconds in others if len(seconds) > 1]
     return {**_peak_summary([first] + [marks for marks, _, _ in others]), "train_b128_live_peak_mb": live,
-            "train_b128_fresh_process_samples_per_s": batch_size / statistics.median(step_s) if step_s else None}
+            "train_b128_fresh_process_samples_per_s": batch_size / statistics.median(step_s) if step_s else None,
+            "malloc_hugepages_tunable": None if env is None else env["GLIBC_TUNABLES"]}
+
+
+def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool) -> dict[str, str] | None:
+    """The environment of a memory measurement's processes: None (this one's) without a threshold
+    or where the huge-page tunable changes nothing; else with ``glibc.malloc.hugetlb`` on or off."""
+    from .allocator import HUGEPAGE_TUNABLE, hugepage_tunables
+
+    if malloc_mmap_threshold_mb is None or (value := hugepage_tunables()) is None:
+        return None
+    if not hugepages:
+        value = value.removesuffix("=1") + "=0"
+    assert value.endswith(f"{HUGEPAGE_TUNABLE}={int(hugepages)}")
+    return {**os.environ, "GLIBC_TUNABLES": value}
 
 
 def _train_memory_once(batch_size: int, device: torch.device, steps: int, watch: bool,
-                       malloc_mmap_threshold_mb: float | None = None,
+                       malloc_mmap_threshold_mb: float | None = None, env: dict[str, str] | None = None,
                        **config) -> tuple[list[float], float | None, list[float]]:
-    """One fresh process: the high-water mark after each step, the live peak (``watch``) and the
-    seconds of each step."""
+    """One fresh process (environment ``env``, default this one's): the high-water mark after each
+    step, the live peak (``watch``) and the seconds of each step."""
     code = (
         "import contextlib, time, torch\n"
         "from omm_pem.allocator import map_large_blocks\n"
@@ -462,7 +485,7 @@ def _train_memory_once(batch_size: int, device: torch.device, steps: int, watch:
         "    print('step', peak, seconds)\n"
         "if watch is not None: print('live', watch.peak / 2**20 if watch.available else None)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     lines = [line.split() for line in out.stdout.splitlines()]
     marks = [float(line[1]) for line in lines if line[:1] == ["step"]]
     seconds = [float(line[2]) for line in lines if line[:1] == ["step"]]
@@ -640,8 +663,9 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     # The memory-for-time switches: the graph GRUs' gates, then also the refiner's activations,
     # recomputed in the backward pass; and on a CPU with glibc the low-memory setting, both switches
     # with malloc mapping large blocks on their own (train.malloc_mmap_threshold_mb), a setting of
-    # the whole process, timed in its own processes. --quick measures the last one, its memory only.
-    from .allocator import glibc_malloc
+    # the whole process, timed in its own processes, with huge pages as `omm-pem train` has them and,
+    # where they change anything, without. --quick measures the low-memory setting, its memory only.
+    from .allocator import glibc_malloc, hugepage_tunables
 
     both = {"recompute_gru": True, "recompute_refiner": True}
     low = {**both, "malloc_mmap_threshold_mb": LOW_MEMORY_MMAP_THRESHOLD_MB}
@@ -651,6 +675,8 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     else:
         variants = {"recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
                     "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
+        if has_low and hugepage_tunables() is not None:
+            variants["low_memory_no_hugepages_variant"] = {**low, "malloc_hugepages": False}
     for key, switches in variants.items():
         other = {**model, **switches}
         result[key] = {**switches, **train_memory(128, dev, runs=runs, steps=steps, **other)}
@@ -677,6 +703,11 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     result["load_average_start"], result["load_average_end"] = list(load_start), list(os.getloadavg())
     result["wall_s"] = time.perf_counter() - started
     return result
+
+
+#: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
+MEMORY_VARIANTS = ("recompute_gru_variant", "recompute_variant", "low_memory_variant",
+                   "low_memory_no_hugepages_variant")
 
 
 def format_report(result: dict[str, Any]) -> str:
@@ -723,12 +754,12 @@ def format_report(result: dict[str, Any]) -> str:
     if result.get("train_b128_live_peak_mb") is not None:
         lines.append(f"live peak (held by tensors and torch, before the allocator's kept pages), train b128: "
                      f"{result['train_b128_live_peak_mb']:.0f} MB")
-    for key in ("recompute_gru_variant", "recompute_variant", "low_memory_variant"):
+    for key in MEMORY_VARIANTS:
         variant = result.get(key)
         if not variant:
             continue
-        settings = ("recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb")
-        switches = ", ".join(f"{k}={variant[k]}" for k in settings if k in variant)
+        settings = ("recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb", "malloc_hugepages_tunable")
+        switches = ", ".join(f"{k}={variant[k]}" for k in settings if variant.get(k) is not None)
         live = variant.get("train_b128_live_peak_mb")
         speed = ""
         if variant.get("train_b128_samples_per_s") is not None:

@@ -83,6 +83,15 @@ def train(args: argparse.Namespace) -> int:
     config = resolve_config(args)
     if args.out:
         config = apply_overrides(config, [f"train.out_dir={args.out}"])
+    if config.train.malloc_mmap_threshold_mb is not None and getattr(args, "own_command_line", False):
+        # the blocks malloc maps on their own cost a page fault per 4 kB; with huge pages, per 2 MB
+        from .allocator import exec_with_hugepages
+
+        try:
+            exec_with_hugepages([sys.executable, *sys.orig_argv[1:]])
+        except OSError as error:
+            print(f"omm-pem train: could not start again with malloc's huge pages ({error}); going on without",
+                  file=sys.stderr)
     result = run_training(config, resume=args.resume, progress=not args.no_progress)
     last = result.history[-1] if result.history else {}
     print(f"trained {len(result.history)} epochs; validation loss {last.get('val/total', float('nan')):.4g}")

@@ -106,7 +106,10 @@ class TrainConfig:
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
             for some speed. With ``model.recompute_gru`` and ``model.recompute_refiner``, 4 keeps
-            batch-128 training under 1 GB. None (default): the allocator is left alone.
+            batch-128 training under 1 GB. ``omm-pem train`` then also starts itself again with
+            malloc's transparent huge pages where the kernel gives them on request
+            (:func:`omm_pem.allocator.exec_with_hugepages`), which takes back most of the speed.
+            None (default): the allocator is left alone.
     """
 
     epochs: int = 500

@@ -1,14 +1,25 @@
 """map_large_blocks: with the threshold fixed, a large block gets its own mapping and leaves the
-process when freed; without it, glibc's risen threshold puts the same block in its heap."""
+process when freed; without it, glibc's risen threshold puts the same block in its heap. And
+exec_with_hugepages: started again with glibc's tunable, a process's mapped blocks get huge pages."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
 import pytest
 
-from omm_pem.allocator import MAX_MMAP_THRESHOLD_MB, glibc_malloc, map_large_blocks
+from omm_pem.allocator import (
+    HUGEPAGE_TUNABLE,
+    MAX_MMAP_THRESHOLD_MB,
+    _glibc,
+    _glibc_version,
+    glibc_malloc,
+    hugepage_mode,
+    hugepage_tunables,
+    map_large_blocks,
+)
 
 glibc = pytest.mark.skipif(not glibc_malloc(), reason="the C library is not glibc")
 
@@ -53,3 +64,48 @@ def test_a_large_block_is_mapped_and_given_back() -> None:
 def test_bad_thresholds_are_refused(bad) -> None:
     with pytest.raises(ValueError, match=r"threshold_mb: expected a number in \(0, 32\] MB, got"):
         map_large_blocks(bad)
+
+
+def test_the_kernels_huge_page_mode_is_the_bracketed_word(tmp_path) -> None:
+    path = tmp_path / "enabled"
+    path.write_text("always [madvise] never\n")
+    assert hugepage_mode(path) == "madvise"
+    path.write_text("[always] madvise never\n")
+    assert hugepage_mode(path) == "always"
+    path.write_text("garbled\n")
+    assert hugepage_mode(path) is None
+    assert hugepage_mode(tmp_path / "missing") is None
+
+
+@pytest.mark.skipif(not glibc_malloc() or _glibc_version(_glibc()) < (2, 35), reason="needs glibc 2.35 or later")
+def test_the_tunable_is_added_only_where_it_changes_something() -> None:
+    assert hugepage_tunables({}, "madvise") == f"{HUGEPAGE_TUNABLE}=1"
+    others = "glibc.malloc.arena_max=1"
+    assert hugepage_tunables({"GLIBC_TUNABLES": others}, "madvise") == f"{others}:{HUGEPAGE_TUNABLE}=1"
+    assert hugepage_tunables({"GLIBC_TUNABLES": f"{others}:{HUGEPAGE_TUNABLE}=0"}, "madvise") is None  # the user's
+    assert hugepage_tunables({}, "always") is None and hugepage_tunables({}, "never") is None
+
+
+# A process that starts itself again with the tunable, then maps a 32 MB block on its own: the
+# kernel backs it with huge pages (AnonHugePages), and the second process does not start again.
+RESTART = """
+import os, sys, torch
+from omm_pem.allocator import exec_with_hugepages, map_large_blocks
+print("run", os.environ.get("GLIBC_TUNABLES", ""), flush=True)
+exec_with_hugepages([sys.executable, *sys.orig_argv[1:]])
+assert map_large_blocks(4)
+block = torch.ones(2**23)
+rollup = open("/proc/self/smaps_rollup").read()
+print("huge", next(int(line.split()[1]) for line in rollup.splitlines() if line.startswith("AnonHugePages:")))
+"""
+
+
+@pytest.mark.skipif(hugepage_tunables({}) is None, reason="huge pages on request: needs glibc 2.35+ and THP 'madvise'")
+def test_a_process_started_again_gets_huge_pages_once() -> None:
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    done = subprocess.run([sys.executable, "-c", RESTART], capture_output=True, text=True, check=True, env=env)
+    runs = [line.split(" ", 1)[1] for line in done.stdout.splitlines() if line.startswith("run")]
+    assert runs == ["", f"{HUGEPAGE_TUNABLE}=1"]  # started twice, the second time with the tunable
+    assert done.stderr.count("starting again with GLIBC_TUNABLES=") == 1
+    huge_kb = int(done.stdout.split("huge ")[1])
+    assert huge_kb >= 2048  # at least one 2 MB page behind the block

@@ -11,7 +11,7 @@ import subprocess
 import pytest
 
 from omm_pem import bench
-from omm_pem.allocator import glibc_malloc
+from omm_pem.allocator import glibc_malloc, hugepage_tunables
 from omm_pem.cli import main
 
 TINY = dict(node_dim=8, hidden=8, head_hidden=8, refiner_hidden=8, refiner_width=8, bps_size=16, future=3)
@@ -69,6 +69,15 @@ def test_fresh_processes_apply_the_allocator_setting_and_are_timed():
     low = bench.train_memory(8, torch.device("cpu"), runs=2, steps=2, malloc_mmap_threshold_mb=4, **TINY)
     assert low["train_b128_fresh_process_samples_per_s"] > 0  # the second process's second step
     assert len(low["train_b128_peak_mb_runs"]) == 2 and low["train_b128_live_peak_mb"] > 0
+    # the processes start as `omm-pem train` would start itself again: with malloc's huge pages
+    # where the tunable changes anything, or with it off when asked
+    assert low["malloc_hugepages_tunable"] == hugepage_tunables()
+    off = bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, malloc_mmap_threshold_mb=4,
+                             malloc_hugepages=False, **TINY)
+    want_off = None if hugepage_tunables() is None else hugepage_tunables().removesuffix("=1") + "=0"
+    assert off["malloc_hugepages_tunable"] == want_off
+    plain = bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, **TINY)
+    assert plain["malloc_hugepages_tunable"] is None  # without the threshold the environment is left alone
     with pytest.raises(subprocess.CalledProcessError):  # the setting is applied in each process, checked
         bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, malloc_mmap_threshold_mb=64, **TINY)
 
@@ -123,8 +132,10 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
                     "## Data path"):
         assert section in text
     assert f"read {result['infer_b1_weight_mb']:.1f} MB of weights" in text and "; compiled" not in text
+    tunable = result["low_memory_variant"]["malloc_hugepages_tunable"] if glibc_malloc() else None
     lean_row = "| `recompute_gru=True`, `recompute_refiner=True`" + (
-        ", `train.malloc_mmap_threshold_mb=4` |" if glibc_malloc() else " |")
+        ", `train.malloc_mmap_threshold_mb=4`" if glibc_malloc() else "") + (
+        f", `GLIBC_TUNABLES={tunable}` |" if tunable else " |")
     assert lean_row in text
     rows = page.targets(result)
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
 
 from omm_pem import cli, cli_commands
+from omm_pem.allocator import hugepage_tunables
 from omm_pem.data.sequence import Sequence
 
 #: A run of seconds: one task, one subject, windows every second, one epoch of three batches.
@@ -88,6 +91,33 @@ def test_train_wrote_a_run_and_refuses_to_overwrite(workspace, capsys):
     code, _, err = run(capsys, "train", *SMALL, "--out", run_dir, "--no-progress")
     assert_one_line_error(code, err, "already holds a run")
     assert (run_dir / "last.pt").read_bytes() == before
+
+
+@pytest.mark.skipif(hugepage_tunables({}) is None, reason="huge pages on request: needs glibc 2.35+ and THP 'madvise'")
+def test_train_with_the_allocator_setting_starts_again_with_huge_pages_once(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    argv = [sys.executable, "-m", "omm_pem", "train", *SMALL, "--set", "train.malloc_mmap_threshold_mb=4",
+            "--out", str(tmp_path / "run"), "--no-progress"]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.count("starting again with GLIBC_TUNABLES=glibc.malloc.hugetlb=1") == 1
+    assert done.stdout.count("trained 1 epochs") == 1 and (tmp_path / "run" / "best.pt").is_file()
+
+
+def test_main_called_with_arguments_never_starts_the_process_again(monkeypatch, tmp_path, capsys):
+    import omm_pem.allocator
+    import omm_pem.train
+
+    calls = []
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", calls.append)
+    done = types.SimpleNamespace(history=[], best_checkpoint=None, last_checkpoint=None)  # what train() prints
+    monkeypatch.setattr(omm_pem.train, "train", lambda config, **kw: calls.append(config) or done)
+    argv = ["train", *SMALL, "--set", "train.malloc_mmap_threshold_mb=4", "--out", str(tmp_path), "--no-progress"]
+    assert cli.main(argv) == 0  # as a script of the user's would call it
+    assert len(calls) == 1 and calls[0].train.malloc_mmap_threshold_mb == 4  # trained, no restart
+    monkeypatch.setattr(sys, "argv", ["omm-pem", *argv])
+    assert cli.main() == 0  # the process's own command line
+    assert calls[1] == [sys.executable, *sys.orig_argv[1:]]
 
 
 def test_evaluate_writes_the_table(workspace, tmp_path, capsys):

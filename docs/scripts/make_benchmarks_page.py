@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from omm_pem._atomic import atomic_write
-from omm_pem.bench import ROUNDING_TOLERANCE
+from omm_pem.bench import MEMORY_VARIANTS, ROUNDING_TOLERANCE
 
 #: Figures for the authors' public implementation (about 3.0 M parameters) on a machine of the
 #: kind the benchmark ran on (2 cores, torch 2.13 CPU, 2 threads). Not measured by this project.
@@ -109,7 +109,7 @@ def weight_reading(b: dict) -> str:
 
 
 DEFAULT_MODEL = "the defaults: the paper's model at KIT MoCap sizes"
-VARIANTS = ("recompute_gru_variant", "recompute_variant", "low_memory_variant")
+VARIANTS = MEMORY_VARIANTS
 
 
 def _settings(variant: dict) -> str:
@@ -117,6 +117,8 @@ def _settings(variant: dict) -> str:
     parts = [f"`{k}={variant[k]}`" for k in ("recompute_gru", "recompute_refiner") if k in variant]
     if "malloc_mmap_threshold_mb" in variant:
         parts.append(f"`train.malloc_mmap_threshold_mb={variant['malloc_mmap_threshold_mb']:g}`")
+    if variant.get("malloc_hugepages_tunable"):
+        parts.append(f"`GLIBC_TUNABLES={variant['malloc_hugepages_tunable']}`")
     return ", ".join(parts)
 
 
@@ -170,7 +172,12 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "useful ones (what is recomputed counts once). The low-memory setting adds "
               "`train.malloc_mmap_threshold_mb=4` (glibc's malloc maps every block of at least 4 MB on its "
               "own and returns it when freed); it holds for a whole process, so its speed is that of the "
-              "steps after the first in those fresh processes (the last column, for every row).", "",
+              "steps after the first in those fresh processes (the last column, for every row). "
+              "`omm-pem train` starts itself again with glibc's huge-page tunable when that setting is "
+              "given and the kernel hands out transparent huge pages only on request "
+              "(`omm_pem.allocator.exec_with_hugepages`); the rows show the `GLIBC_TUNABLES` value their "
+              "processes started with (`glibc.malloc.hugetlb=0`: the same setting without huge pages).",
+              "",
               "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
               "| live peak | samples/s in the fresh processes |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     configs = [("defaults", b)] + [(_settings(b[key]), b[key]) for key in VARIANTS if key in b]
