@@ -5,9 +5,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - a training step at batch 32 and 128, forward, backward and optimiser step separately, for the
   full model and for the plain-heads ablation (the equal-work comparison with the authors' release);
 - inference: the full reconstruction + 20-step forecast at batch 1 (latency) and 128 (throughput);
-  at batch 1 also compiled (:class:`~omm_pem.CompiledForecaster`, unrolled and one graph per
-  rollout step), timed in turn with the eager model, unless ``--quick`` or ``--no-compile``
-  (compiling takes minutes);
+  at batch 1 also compiled (:class:`~omm_pem.CompiledForecaster`: unrolled, unrolled without
+  shared constants, and one graph per rollout step), timed in turn with the eager model, unless
+  ``--quick`` or ``--no-compile`` (compiling takes minutes);
 - FLOPs per sample, counted with ``torch.utils.flop_counter``, and the achieved FLOP rate as a
   fraction of this machine's own float32 matrix-multiply rate, measured in the same run;
 - for batch 1, where the matrix products have a few rows, the bytes of weights a forecast's
@@ -258,12 +258,23 @@ def weight_reading(device: torch.device, **config) -> dict[str, float]:
             "parameter_bytes": sum(p.numel() * p.element_size() for p in model.parameters())}
 
 
+#: Consecutive calls of one model in :func:`compiled_inference`'s turns; the first of each block
+#: is not counted, as it refills the caches that the other models' calls emptied.
+COMPILED_BLOCK = 4
+
+
 def compiled_inference(batch_size: int, device: torch.device, repeats: int, warmup: int,
                        mode: str = "max-autotune-no-cudagraphs", **config) -> dict[str, float]:
-    """:class:`~omm_pem.CompiledForecaster` (unrolled, the default) against the same compiled one
-    graph per rollout step (``unroll=False``) and the eager model, on the same new data, in this
-    run: each one's first call (it compiles), the medians of later calls, timed in turn, and the
-    largest difference between the compiled and the eager forecasts (of either compiled model)."""
+    """:class:`~omm_pem.CompiledForecaster` (unrolled, the default) against the same compiled
+    without shared constants (``share_constants=False``: a packed copy of each weight per rollout
+    step), compiled one graph per rollout step (``unroll=False``) and the eager model, on the same
+    new data, in this run: each one's first call (it compiles), the medians of later calls, and the
+    largest difference between the compiled and the eager forecasts (of any compiled model).
+
+    The models take turns in blocks of :data:`COMPILED_BLOCK` calls, so that a change in the
+    machine's load hits all of them; the first call of a block is not counted. A forecaster in
+    use runs one model again and again, with its weights in cache, and the unshared graph's 60 MB
+    of constants would otherwise empty the cache before each call of the others."""
     from .model import CompiledForecaster
 
     model, batch = _model_and_batch(batch_size, device, **config)
@@ -273,8 +284,8 @@ def compiled_inference(batch_size: int, device: torch.device, repeats: int, warm
     runs: dict[str, Callable[[Any], Any]] = {}
     compile_s: dict[str, float] = {}
     diff = 0.0
-    for name, unroll in (("compiled", True), ("per_step", False)):
-        runs[name] = CompiledForecaster(model, mode=mode, unroll=unroll)
+    for name, unroll, share in (("compiled", True, True), ("copies", True, False), ("per_step", False, True)):
+        runs[name] = CompiledForecaster(model, mode=mode, unroll=unroll, share_constants=share)
         start = time.perf_counter()
         out = runs[name](batch)
         _sync(device)
@@ -282,23 +293,25 @@ def compiled_inference(batch_size: int, device: torch.device, repeats: int, warm
         diff = max(diff, (out.forecast.human - want.human).abs().max().item(),
                    (out.forecast.objects - want.objects).abs().max().item())
     runs["eager"] = model
-    calls = len(runs) * (warmup + repeats)
-    batches = _new_data(batch, calls)
+    counted = COMPILED_BLOCK - 1
+    turns = -(-(warmup + repeats) // counted)  # enough blocks for warmup + repeats counted calls
+    batches = _new_data(batch, len(runs) * turns * COMPILED_BLOCK)
     seconds: dict[str, list[float]] = {name: [] for name in runs}
-    order = list(runs)
     with torch.no_grad():
-        for i in range(calls):  # in turn, so that a change in the machine's load hits all of them
-            name = order[i % len(order)]
-            _sync(device)
-            t0 = time.perf_counter()
-            runs[name](next(batches))
-            _sync(device)
-            if i >= len(runs) * warmup:
-                seconds[name].append(time.perf_counter() - t0)
-    median = {name: statistics.median(values) for name, values in seconds.items()}
-    return {"seconds": median["compiled"], "per_step_seconds": median["per_step"], "eager_seconds": median["eager"],
-            "compile_s": compile_s["compiled"], "per_step_compile_s": compile_s["per_step"], "max_abs_diff": diff,
-            "mode": mode}
+        for _ in range(turns):
+            for name, run in runs.items():
+                for call in range(COMPILED_BLOCK):
+                    _sync(device)
+                    t0 = time.perf_counter()
+                    run(next(batches))
+                    _sync(device)
+                    if call:
+                        seconds[name].append(time.perf_counter() - t0)
+    median = {name: statistics.median(values[warmup:]) for name, values in seconds.items()}
+    return {"seconds": median["compiled"], "copies_seconds": median["copies"], "per_step_seconds": median["per_step"],
+            "eager_seconds": median["eager"], "compile_s": compile_s["compiled"],
+            "copies_compile_s": compile_s["copies"], "per_step_compile_s": compile_s["per_step"],
+            "max_abs_diff": diff, "mode": mode}
 
 
 def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dict[str, dict[str, float]]:
@@ -641,6 +654,8 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         result.update(infer_b1_compiled_ms=fast["seconds"] * 1e3,
                       infer_b1_compiled_eager_ms=fast["eager_seconds"] * 1e3, infer_b1_compile_s=fast["compile_s"],
                       infer_b1_compiled_per_step_ms=fast["per_step_seconds"] * 1e3,
+                      infer_b1_compiled_copies_ms=fast["copies_seconds"] * 1e3,
+                      infer_b1_compile_copies_s=fast["copies_compile_s"],
                       infer_b1_compile_per_step_s=fast["per_step_compile_s"],
                       infer_b1_compiled_max_abs_diff=fast["max_abs_diff"], infer_b1_compiled_mode=fast["mode"])
     for bs in ((128,) if quick else (32, 128)):
@@ -726,8 +741,10 @@ def format_report(result: dict[str, Any]) -> str:
         lines.append(f"compiled inference ({result['infer_b1_compiled_mode']}): batch 1 "
                      f"{result['infer_b1_compiled_ms']:.2f} ms vs {result['infer_b1_compiled_eager_ms']:.2f} ms "
                      "eager in "
-                     f"alternation ({result['infer_b1_compiled_eager_ms'] / result['infer_b1_compiled_ms']:.2f}x); "
-                     f"first call (compiling) {result['infer_b1_compile_s']:.0f} s; one graph per rollout step "
+                     f"turn ({result['infer_b1_compiled_eager_ms'] / result['infer_b1_compiled_ms']:.2f}x); "
+                     f"first call (compiling) {result['infer_b1_compile_s']:.0f} s; without shared constants "
+                     f"{result['infer_b1_compiled_copies_ms']:.2f} ms (compiling "
+                     f"{result['infer_b1_compile_copies_s']:.0f} s); one graph per rollout step "
                      f"{result['infer_b1_compiled_per_step_ms']:.2f} ms (compiling "
                      f"{result['infer_b1_compile_per_step_s']:.0f} s); largest difference "
                      f"{result['infer_b1_compiled_max_abs_diff']:.1e}"

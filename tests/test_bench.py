@@ -142,12 +142,16 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     assert f"{result['infer_b1_ms']:.1f} ms" in text and "compiled" not in rows[0][1]  # --quick: not compiled
     compiled = {**result, "infer_b1_compiled_ms": 2.0, "infer_b1_compiled_eager_ms": 6.0, "infer_b1_compile_s": 90.0,
                 "infer_b1_compiled_per_step_ms": 3.0, "infer_b1_compile_per_step_s": 30.0,
+                "infer_b1_compiled_copies_ms": 2.5, "infer_b1_compile_copies_s": 80.0,
                 "infer_b1_compiled_max_abs_diff": 1e-6, "infer_b1_compiled_mode": "default"}
     assert page.targets(compiled)[0][1:] == (f"{result['infer_b1_ms']:.1f} ms eager, 2.0 ms compiled",
                                              "authors: 40 ms", True)
     assert "(3.00x)" in page.render_page(compiled) and "(3.00x)" in bench.format_report(compiled)
     assert "(`unroll=False`) took 3.00 ms (1.50x the unrolled graph's time)" in page.render_page(compiled)
     assert "one graph per rollout step 3.00 ms" in bench.format_report(compiled)
+    assert "(`share_constants=False`: a packed copy of each weight for every rollout step, as TorchInductor makes " \
+           "them) it took 2.50 ms (1.25x)" in page.render_page(compiled)
+    assert "without shared constants 2.50 ms (compiling 80 s)" in bench.format_report(compiled)
     assert "float32 rounding of fused kernels" in page.render_page(compiled)
     wrong = {**compiled, "infer_b1_compiled_max_abs_diff": 23.2}  # what a miscompiled graph gave
     assert "more than float32 rounding explains" in page.render_page(wrong)
@@ -221,18 +225,24 @@ def test_compiled_inference_times_every_path_in_turn_on_new_data(monkeypatch):
     calls = []
 
     class Standin:
-        def __init__(self, model, mode, unroll):
-            self.model, self.mode, self.unroll = model, mode, unroll
+        def __init__(self, model, mode, unroll, share_constants):
+            self.model, self.name = model, {(True, True): "compiled", (True, False): "copies"}.get(
+                (unroll, share_constants), "per_step")
 
         def __call__(self, batch):
-            calls.append((self.unroll, batch.bps.data_ptr()))
+            calls.append((self.name, batch.bps.data_ptr()))
             with torch.no_grad():
                 return self.model(batch)
 
     monkeypatch.setattr(model_package, "CompiledForecaster", Standin)
     measured = bench.compiled_inference(1, torch.device("cpu"), repeats=3, warmup=1, mode="default", **TINY)
     assert measured["mode"] == "default" and measured["max_abs_diff"] == 0.0  # the same eager model
-    for key in ("seconds", "per_step_seconds", "eager_seconds", "compile_s", "per_step_compile_s"):
+    for key in ("seconds", "copies_seconds", "per_step_seconds", "eager_seconds", "compile_s", "copies_compile_s",
+                "per_step_compile_s"):
         assert measured[key] > 0, key
-    assert [unroll for unroll, _ in calls] == [True, False] + [True, False] * 4  # first calls, then in turn
-    assert len({ptr for _, ptr in calls[2:]}) == 8  # new data each time
+    # the first calls (compiling), then in turn, in blocks of COMPILED_BLOCK calls; warmup + repeats = 4
+    # counted calls of each need two blocks (the eager model's calls are not recorded by the stand-ins)
+    block = bench.COMPILED_BLOCK
+    turn = [name for name in ("compiled", "copies", "per_step") for _ in range(block)]
+    assert [name for name, _ in calls] == ["compiled", "copies", "per_step"] + turn * 2
+    assert len({ptr for _, ptr in calls[3:]}) == len(calls) - 3  # new data each time

@@ -178,3 +178,43 @@ def test_the_refiner_compiles_right_with_the_default_mode_and_frozen_weights():
             got = compiled(context, markers, table, side, index, given)
             want = refine(context, markers, table, side, index, given)
             torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_a_weight_used_at_every_unrolled_step_is_packed_once():
+    """TorchInductor's CPU matrix-product template (max-autotune, frozen weights) packs the weight of
+    each product into a constant of its own, so an unrolled loop over one Linear held a packed copy per
+    step. Within ``shared_equal_constants`` (which the wrapper compiles in) the later steps take the
+    first one's constant, and the result is the eager one."""
+    import inspect
+
+    from omm_pem.model.compiled import shared_equal_constants
+
+    mode = inspect.signature(CompiledForecaster).parameters["mode"].default
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(32, 32).eval().requires_grad_(False)
+
+    def rollout(x):
+        for _ in range(4):
+            x = torch.tanh(layer(x))
+        return x
+
+    x = torch.randn(3, 32)
+    with torch.no_grad(), torch._inductor.config.patch(freezing=True), shared_equal_constants() as shared:
+        got = torch.compile(rollout, mode=mode, dynamic=False)(x)
+    assert len(shared) >= 3  # steps 2-4 reuse step 1's packed weight (and bias)
+    torch.testing.assert_close(got, rollout(x), rtol=1e-5, atol=1e-6)
+    with shared_equal_constants() as outside:  # nothing compiles here: nothing is shared
+        rollout(x)
+    assert outside == []
+
+
+def test_the_wrapper_compiles_with_shared_constants_unless_told_not_to():
+    from torch._inductor.graph import GraphLowering
+
+    plain = GraphLowering.allocate_non_dup_const_name
+    model = BimanualForecaster(ForecasterConfig(**TINY))
+    with CompiledForecaster(model, mode="default")._settings():
+        assert GraphLowering.allocate_non_dup_const_name is not plain
+    assert GraphLowering.allocate_non_dup_const_name is plain  # put back after the block
+    with CompiledForecaster(model, mode="default", share_constants=False)._settings():
+        assert GraphLowering.allocate_non_dup_const_name is plain

@@ -81,8 +81,14 @@ def _compiled_paragraph(b: dict) -> str:
     """How the compiled models were timed, what compiling took, and how far they are from eager."""
     fast, eager = b["infer_b1_compiled_ms"], b["infer_b1_compiled_eager_ms"]
     text = (f"The compiled model (`CompiledForecaster`, the whole forward pass unrolled into one graph) was "
-            f"timed in turn with the eager one on the same new data: {fast:.2f} against {eager:.2f} ms "
+            f"timed in turn with the eager one on the same new data, in blocks of consecutive calls whose first "
+            f"call is not counted: {fast:.2f} against {eager:.2f} ms "
             f"({eager / fast:.2f}x); its first call, which compiles, took {b['infer_b1_compile_s']:.0f} s")
+    if b.get("infer_b1_compiled_copies_ms") is not None:
+        copies = b["infer_b1_compiled_copies_ms"]
+        text += (f". Compiled without shared constants (`share_constants=False`: a packed copy of each weight "
+                 f"for every rollout step, as TorchInductor makes them) it took {copies:.2f} ms "
+                 f"({copies / fast:.2f}x), and its first call {b['infer_b1_compile_copies_s']:.0f} s")
     if b.get("infer_b1_compiled_per_step_ms") is not None:
         per_step = b["infer_b1_compiled_per_step_ms"]
         text += (f". In the same turns, the same model compiled with one graph per rollout step "
@@ -197,6 +203,9 @@ def render_page(b: dict, notes: str | None = None) -> str:
               *([f"| 1, compiled (`CompiledForecaster`, `{b['infer_b1_compiled_mode']}`) | "
                  f"{b['infer_b1_compiled_ms']:.1f} ms | {1e3 / b['infer_b1_compiled_ms']:.1f} | |"]
                 if b.get("infer_b1_compiled_ms") is not None else []),
+              *([f"| 1, compiled without shared constants (`share_constants=False`) | "
+                 f"{b['infer_b1_compiled_copies_ms']:.1f} ms | {1e3 / b['infer_b1_compiled_copies_ms']:.1f} | |"]
+                if b.get("infer_b1_compiled_copies_ms") is not None else []),
               *([f"| 1, compiled one graph per rollout step (`unroll=False`) | "
                  f"{b['infer_b1_compiled_per_step_ms']:.1f} ms | {1e3 / b['infer_b1_compiled_per_step_ms']:.1f} | |"]
                 if b.get("infer_b1_compiled_per_step_ms") is not None else []),

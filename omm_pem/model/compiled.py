@@ -20,6 +20,16 @@ weights where it measures them faster. With ``cpp_wrapper=True`` each graph runs
 generated C++ rather than Python. Φ's products with the BPS, the same at every step, are taken
 once per forecast (``GrabNetRefiner.bps_products``).
 
+**One copy of each weight.** That matrix-product template packs the weight of every product it
+serves into a constant of its own, and Inductor shares a constant only with one that is the same
+tensor. In the unrolled graph the T2 steps multiply by the same GRU and head weights, so the
+graph held T2 packed copies of each: 60 MB of constants at KIT MoCap sizes, against 11.7 MB of
+parameters, more than the 32 MB last-level cache of the development machine, and every step read
+its own copies from main memory. While it compiles, the wrapper lets a new constant equal to one
+the graph already holds (layout, shape, strides, dtype, device and every value) take that one's
+name instead (:func:`shared_equal_constants`, ``share_constants=True``); compiled code only reads
+its constants, so equal ones are interchangeable.
+
 **What stays the same.** The forward pass is :meth:`BimanualForecaster.forward` itself, run on
 a private copy of the model and compiled (whole, or its ``reconstruct``, ``encode_past`` and
 ``rollout_step``); the outputs have the same fields and shapes and equal the eager ones to float32
@@ -50,6 +60,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+from collections.abc import Iterator
 
 import torch
 
@@ -57,7 +68,7 @@ from ..data.batch import Batch
 from .forecaster import BimanualForecaster
 from .output import ForecastOutput
 
-__all__ = ["CompiledForecaster", "COMPILE_MODES"]
+__all__ = ["CompiledForecaster", "COMPILE_MODES", "shared_equal_constants"]
 
 #: ``torch.compile`` modes this wrapper accepts (CUDA graphs are left out: the rollout feeds each
 #: step's outputs to the next, and the model may run on a CPU).
@@ -80,6 +91,9 @@ class CompiledForecaster:
         unroll (bool): compile the whole forward pass as one graph, the T2 rollout steps
             unrolled (default), or the reconstruction, the encoding of the past and one rollout
             step as graphs of their own (False: faster to compile, slower to run).
+        share_constants (bool): compile within :func:`shared_equal_constants`, so that a weight
+            used at every step is held (and read) once, not once per step. Default True; False
+            compiles as Inductor does on its own (the plain path ``omm-pem bench`` times it against).
 
     Call it like the model in evaluation mode: ``fast(batch, past=..., ground_truth_labels=...)``
     returns a :class:`ForecastOutput`.
@@ -97,12 +111,14 @@ class CompiledForecaster:
         freeze: bool = True,
         cpp_wrapper: bool = True,
         unroll: bool = True,
+        share_constants: bool = True,
     ) -> None:
         if not isinstance(model, BimanualForecaster):
             raise TypeError(f"model: expected a BimanualForecaster, got {type(model).__name__}")
         if mode not in COMPILE_MODES:
             raise ValueError(f"mode: expected one of {COMPILE_MODES}, got {mode!r}")
         self.mode, self.freeze, self.cpp_wrapper, self.unroll = mode, bool(freeze), bool(cpp_wrapper), bool(unroll)
+        self.share_constants = bool(share_constants)
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
         # Instance attributes shadow the methods of the copy: it runs its own forward pass, compiled
         # or with the compiled graphs in place of the methods it calls. Inside a graph the GRUs run
@@ -156,4 +172,59 @@ class CompiledForecaster:
         stack = contextlib.ExitStack()
         stack.enter_context(torch._dynamo.config.patch(allow_rnn=True))  # F_enc's and F_dec's nn.GRU
         stack.enter_context(torch._inductor.config.patch(freezing=self.freeze, cpp_wrapper=self.cpp_wrapper))
+        if self.share_constants:
+            stack.enter_context(shared_equal_constants())
         return stack
+
+
+@contextlib.contextmanager
+def shared_equal_constants() -> Iterator[list[str]]:
+    """Within the block, TorchInductor gives a new graph constant that equals one the graph already
+    holds (strided layout, same shape, strides, dtype, device and values) that constant's name,
+    instead of keeping a copy. Yields the list of the names so shared, one entry per copy avoided.
+
+    Inductor's own check (``GraphLowering.allocate_non_dup_const_name``) shares a constant only
+    with one that is the same tensor; equal tensors made apart, as the weight packed anew for each
+    product that uses it, each become a constant. Where this torch lowers graphs otherwise (no such
+    method), or where constants are folded at run time (``aot_inductor.use_runtime_constant_folding``),
+    nothing changes.
+    """
+    from torch._inductor import graph as lowering
+
+    graph_class = getattr(lowering, "GraphLowering", None)
+    original = getattr(graph_class, "allocate_non_dup_const_name", None)
+    shared: list[str] = []
+    if original is None:
+        yield shared
+        return
+
+    def allocate(self, name, data):
+        if not getattr(getattr(torch._inductor.config, "aot_inductor", None), "use_runtime_constant_folding", False):
+            match = _equal_constant(self.constants, data)
+            if match is not None:
+                shared.append(match)
+                return match
+        return original(self, name, data)
+
+    graph_class.allocate_non_dup_const_name = allocate
+    try:
+        yield shared
+    finally:
+        graph_class.allocate_non_dup_const_name = original
+
+
+def _equal_constant(constants: dict[str, torch.Tensor], data: torch.Tensor) -> str | None:
+    """The name of a constant equal to ``data`` in every respect, or None (also for fake tensors
+    and other layouts, which are not compared)."""
+    from torch._subclasses.fake_tensor import FakeTensor
+    from torch.utils._python_dispatch import _disable_current_modes
+
+    if isinstance(data, FakeTensor) or data.layout != torch.strided:
+        return None
+    with _disable_current_modes():  # compare real values, whatever mode the lowering runs in
+        for name, value in constants.items():
+            if (not isinstance(value, FakeTensor) and value.layout == torch.strided and value.shape == data.shape
+                    and value.stride() == data.stride() and value.dtype == data.dtype
+                    and value.device == data.device and torch.equal(value, data)):
+                return name
+    return None
