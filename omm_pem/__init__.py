@@ -1,6 +1,6 @@
 """omm-pem: the Object Motion Module and the Pose Ensemble Module as plug-in components."""
 
-from .allocator import map_large_blocks
+from .allocator import exec_with_hugepages, map_large_blocks
 from .bps import BasisPointSet
 from .checkpoint import load_checkpoint
 from .config import ExperimentConfig, preset
@@ -13,6 +13,7 @@ from .losses import ForecastLoss
 from .masking import UnimanualObservation, frozen_frame, mask_unimanual
 from .metrics import MetricAccumulator
 from .model import BimanualForecaster, CompiledForecaster, ForecasterConfig, ForecastOutput, StageOutput
+from .model.compiled import shared_equal_constants
 from .model.registry import build_model
 from .omm import ObjectMotionModule, OMMOutput, omm_gate
 from .pem import ContactClassifier, PEMOutput, PoseEnsembleModule
@@ -34,6 +35,7 @@ __all__ = [
     "gru_sequence",
     "BimanualForecaster",
     "CompiledForecaster",
+    "shared_equal_constants",
     "ForecasterConfig",
     "ForecastOutput",
     "StageOutput",
@@ -43,6 +45,7 @@ __all__ = [
     "build_model",
     "load_checkpoint",
     "map_large_blocks",
+    "exec_with_hugepages",
     "Batch",
     "validate_batch",
     "BasisPointSet",
