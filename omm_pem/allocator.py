@@ -93,9 +93,12 @@ def hugepage_mode(path: Path = _THP_ENABLED) -> str | None:
     return text[start + 1 : end] if 0 <= start < end else None
 
 
-def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None = None) -> str | None:
+def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None = None,
+                      on: bool = True) -> str | None:
     """The ``GLIBC_TUNABLES`` value that adds ``glibc.malloc.hugetlb=1`` to ``environ``'s, where that
-    would give this process's malloc transparent huge pages it does not have; else None.
+    would give this process's malloc transparent huge pages it does not have; else None. With
+    ``on=False``, where it would, the value that adds ``glibc.malloc.hugetlb=0`` instead (the same
+    process without them, for a comparison).
 
     None where the C library is not glibc 2.35 or later, where the kernel's mode (``mode``, default
     :func:`hugepage_mode`) is not ``"madvise"`` (``"always"`` gives them without asking, ``"never"``
@@ -110,7 +113,7 @@ def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None
     current = environ.get("GLIBC_TUNABLES", "")
     if any(item.split("=", 1)[0] == HUGEPAGE_TUNABLE for item in current.split(":")):
         return None
-    return ":".join(filter(None, (current, f"{HUGEPAGE_TUNABLE}=1")))
+    return ":".join(filter(None, (current, f"{HUGEPAGE_TUNABLE}={int(on)}")))
 
 
 def exec_with_hugepages(argv: Sequence[str]) -> None:

@@ -458,13 +458,10 @@ def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: in
 def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool) -> dict[str, str] | None:
     """The environment of a memory measurement's processes: None (this one's) without a threshold
     or where the huge-page tunable changes nothing; else with ``glibc.malloc.hugetlb`` on or off."""
-    from .allocator import HUGEPAGE_TUNABLE, hugepage_tunables
+    from .allocator import hugepage_tunables
 
-    if malloc_mmap_threshold_mb is None or (value := hugepage_tunables()) is None:
+    if malloc_mmap_threshold_mb is None or (value := hugepage_tunables(on=hugepages)) is None:
         return None
-    if not hugepages:
-        value = value.removesuffix("=1") + "=0"
-    assert value.endswith(f"{HUGEPAGE_TUNABLE}={int(hugepages)}")
     return {**os.environ, "GLIBC_TUNABLES": value}
 
 
