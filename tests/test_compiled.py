@@ -108,6 +108,26 @@ def test_the_wrapper_keeps_the_weights_it_was_made_with(models):
         model.load_state_dict(saved)
 
 
+def test_each_wrapper_counts_its_own_graphs():
+    """With TorchDynamo's limit of graphs per code object at 1, a second wrapper (another model,
+    the same shapes) still compiles and forecasts with its own weights: the wrappers' copies share
+    the code of ``forward``, but each keeps its own graphs. Without that, the second one would run
+    eager, and a process comparing nine checkpoints would do so at the default limit."""
+    cfg = ForecasterConfig(**{**TINY, "observed": 2, "future": 2})
+    batch = _batch(cfg)
+    graphs = torch._dynamo.utils.counters["stats"]
+    with torch._dynamo.config.patch(recompile_limit=1):
+        for seed in (7, 8):
+            torch.manual_seed(seed)
+            model = BimanualForecaster(cfg).eval()
+            before = graphs["unique_graphs"]
+            got = CompiledForecaster(model, mode="default", cpp_wrapper=False)(batch).forecast
+            assert graphs["unique_graphs"] == before + 1, f"the wrapper of seed {seed} did not compile"
+            with torch.no_grad():
+                want = model(batch).forecast
+            assert _close(want.objects, got.objects) and _close(want.human, got.human)
+
+
 def test_bad_arguments_are_named():
     cfg = ForecasterConfig(**TINY)
     model = BimanualForecaster(cfg)

@@ -41,12 +41,16 @@ rollout (tested).
 
 - The weights are those of the model when the wrapper was made (it keeps a copy); after training
   further or loading other weights, make a new one.
-- Each new input shape (batch size, object slots, window lengths) compiles once, on its first call;
-  with autotuning that takes minutes at KIT MoCap sizes (on a 2-core CPU about 5 min, or 1.5–2
-  min with ``unroll=False``). Inductor keeps its autotuning results on disk, but a later process
-  compiles the graphs again: measured there, a second process took nearly as long (277 against
-  297 s for the same unrolled graphs). On a CPU Inductor needs a C++ compiler (``g++`` or
-  ``clang++``).
+- Each new input shape (batch size, object slots, window lengths) compiles once, on its first
+  call; with autotuning that takes minutes at KIT MoCap sizes (on a 2-core CPU about 5 min, or
+  1.5–2 min with ``unroll=False``). Inductor keeps its autotuning results on disk, but a later
+  process compiles the graphs again: measured there, a second process took nearly as long (277
+  against 297 s for the same unrolled graphs). On a CPU Inductor needs a C++ compiler (``g++``
+  or ``clang++``).
+- A wrapper holds up to ``torch._dynamo.config.recompile_limit`` graphs (8 by default) for its
+  input shapes and settings (``past``, ``ground_truth_labels``); a call that would need one more
+  runs eager, with TorchDynamo's warning. Every wrapper counts its own, however many the process
+  makes.
 - Evaluation only: no gradients, BatchNorm running statistics, argmax contact selection.
 
 Example (compiling takes minutes at full size; ``tests/test_compiled.py`` runs a tiny model)::
@@ -124,16 +128,16 @@ class CompiledForecaster:
         # or with the compiled graphs in place of the methods it calls. Inside a graph the GRUs run
         # every slot (packed_rows), so that shapes stay static.
         if self.unroll:  # TorchDynamo traces forecast()'s loop: the T2 steps unrolled in one graph
-            self.model.forward = torch.compile(self.model.forward, mode=mode, dynamic=False)
+            self.model.forward = _compile(self.model.forward, mode)
             return
         if not model.config.bimanual_input:
-            self.model.reconstruct = torch.compile(self.model.reconstruct, mode=mode, dynamic=False)
+            self.model.reconstruct = _compile(self.model.reconstruct, mode)
         # Static shapes: F_dec runs every slot, so that the (eager) rollout loop does not pass the step's
         # graph the rows of the real nodes, whose number changes with the data and would compile a
         # graph for each.
         self.model.fc_gru.pack_nodes = False
-        self.model.encode_past = torch.compile(self.model.encode_past, mode=mode, dynamic=False)
-        step = torch.compile(self.model.rollout_step, mode=mode, dynamic=False)
+        self.model.encode_past = _compile(self.model.encode_past, mode)
+        step = _compile(self.model.rollout_step, mode)
 
         def rollout_step(h, previous, *args, advance: bool = True, **kwargs):
             # One graph for every step: the first step's inputs are slices of the past (other
@@ -175,6 +179,21 @@ class CompiledForecaster:
         if self.share_constants:
             stack.enter_context(shared_equal_constants())
         return stack
+
+
+def _compile(method, mode: str):
+    """``torch.compile`` for one method of the private copy, static shapes, with graphs of its own.
+
+    TorchDynamo keeps compiled graphs per code object, so every copy's ``forward`` shares one list,
+    and a code object's list holds ``torch._dynamo.config.recompile_limit`` graphs (8) at most:
+    past that, a method runs eager, with a warning. Compiled with ``isolate_recompiles`` (where
+    this torch has it), each call of :func:`torch.compile` keeps its own list, so that the limit
+    counts the input shapes of one wrapper, not those of every wrapper the process has made
+    (tested)."""
+    import inspect
+
+    own = {"isolate_recompiles": True} if "isolate_recompiles" in inspect.signature(torch.compile).parameters else {}
+    return torch.compile(method, mode=mode, dynamic=False, **own)
 
 
 @contextlib.contextmanager
