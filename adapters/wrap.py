@@ -35,6 +35,7 @@ from torch import nn
 
 from omm_pem.data.batch import Batch
 from omm_pem.model.config import ForecasterConfig
+from omm_pem.model.forecaster import PAST_CHOICES
 from omm_pem.model.heads import HeadOutput, keep_observed
 from omm_pem.model.output import ForecastOutput, StageOutput
 from omm_pem.omm import ObjectMotionModule
@@ -46,7 +47,6 @@ __all__ = ["AdaptedForecaster", "StageModules", "wrap", "entity_labels", "MODULE
 
 #: The ``modules`` argument of :func:`wrap` and ``build_backbone``.
 MODULE_CHOICES = ("none", "omm", "pem", "omm+pem")
-PAST_CHOICES = ("reconstruction", "ground_truth")
 
 
 def rows(t: torch.Tensor | None) -> torch.Tensor | None:
