@@ -108,7 +108,8 @@ class TrainConfig:
             for some speed. With ``model.recompute_gru`` and ``model.recompute_refiner``, 4 keeps
             batch-128 training under 1 GB. ``omm-pem train`` then also starts itself again with
             malloc's transparent huge pages where the kernel gives them on request
-            (:func:`omm_pem.allocator.exec_with_hugepages`), which takes back most of the speed.
+            (:func:`omm_pem.allocator.exec_with_hugepages`), which takes back part of the speed
+            (1.05 to 1.42 times in the benchmark's runs, docs/benchmarks.md).
             None (default): the allocator is left alone.
     """
 

@@ -115,7 +115,6 @@ def weight_reading(b: dict) -> str:
 
 
 DEFAULT_MODEL = "the defaults: the paper's model at KIT MoCap sizes"
-VARIANTS = MEMORY_VARIANTS
 
 
 def _settings(variant: dict) -> str:
@@ -186,7 +185,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "",
               "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
               "| live peak | samples/s in the fresh processes |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-    configs = [("defaults", b)] + [(_settings(b[key]), b[key]) for key in VARIANTS if key in b]
+    configs = [("defaults", b)] + [(_settings(b[key]), b[key]) for key in MEMORY_VARIANTS if key in b]
     for name, v in configs:
         fraction, speed = v.get("train_b128_flop_fraction"), v.get("train_b128_samples_per_s")
         live, fresh = v.get("train_b128_live_peak_mb"), v.get("train_b128_fresh_process_samples_per_s")

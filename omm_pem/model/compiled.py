@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import inspect
 from collections.abc import Iterator
 
 import torch
@@ -181,6 +182,11 @@ class CompiledForecaster:
         return stack
 
 
+#: ``torch.compile``'s argument for graphs of a call's own, where this torch has it (2.13 does).
+_OWN_GRAPHS = ({"isolate_recompiles": True} if "isolate_recompiles" in inspect.signature(torch.compile).parameters
+               else {})
+
+
 def _compile(method, mode: str):
     """``torch.compile`` for one method of the private copy, static shapes, with graphs of its own.
 
@@ -190,10 +196,8 @@ def _compile(method, mode: str):
     this torch has it), each call of :func:`torch.compile` keeps its own list, so that the limit
     counts the input shapes of one wrapper, not those of every wrapper the process has made
     (tested)."""
-    import inspect
+    return torch.compile(method, mode=mode, dynamic=False, **_OWN_GRAPHS)
 
-    own = {"isolate_recompiles": True} if "isolate_recompiles" in inspect.signature(torch.compile).parameters else {}
-    return torch.compile(method, mode=mode, dynamic=False, **own)
 
 
 @contextlib.contextmanager
