@@ -16,7 +16,8 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
   ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
-  (:func:`train_memory`: what was allocated, before the allocator's kept pages), also with the
+  (:func:`train_memory`: what was allocated, before the allocator's kept pages), also, on a CPU,
+  with ``nn.GRU`` in place of the lean graph GRUs (``lean_gru=False``), with the
   memory-for-time switches ``recompute_gru`` and ``recompute_refiner``, and on a CPU with glibc
   with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
   :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes, which get malloc's huge pages
@@ -685,7 +686,9 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     if quick:
         variants = {"low_memory_variant": low} if has_low else {"recompute_variant": both}
     else:
-        variants = {"recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
+        # nn.GRU through autograd, the plain path the lean graph GRUs replace on a CPU
+        plain_gru = {"plain_gru_variant": {"lean_gru": False}} if dev.type == "cpu" else {}
+        variants = {**plain_gru, "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
                     "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
         if has_low and hugepage_tunables() is not None:
             variants["low_memory_no_hugepages_variant"] = {**low, "malloc_hugepages": False}
@@ -718,7 +721,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
 
 
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
-MEMORY_VARIANTS = ("recompute_gru_variant", "recompute_variant", "low_memory_variant",
+MEMORY_VARIANTS = ("plain_gru_variant", "recompute_gru_variant", "recompute_variant", "low_memory_variant",
                    "low_memory_no_hugepages_variant")
 
 
@@ -772,7 +775,8 @@ def format_report(result: dict[str, Any]) -> str:
         variant = result.get(key)
         if not variant:
             continue
-        settings = ("recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb", "malloc_hugepages_tunable")
+        settings = ("lean_gru", "recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb",
+                    "malloc_hugepages_tunable")
         switches = ", ".join(f"{k}={variant[k]}" for k in settings if variant.get(k) is not None)
         live = variant.get("train_b128_live_peak_mb")
         speed = ""

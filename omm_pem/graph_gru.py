@@ -99,7 +99,7 @@ class _EdgeMessages(torch.autograd.Function):
         \partial v_j = g^v_j - g^o_j + [j = a_1] \sum_{j' \ne a_1} g^o_{j'} + [j = a_2]\, g^o_{a_1}
 
     since every node but a₁ reads its "others" maximum from a₁, and a₁ reads it from a₂. Only a₁,
-    a₂ (..., 1, C) and the receiving nodes (..., E, 1) are kept for it.
+    a₂ (..., 1, C; one byte each where E ≤ 256) and the receiving nodes (..., E, 1) are kept for it.
     """
 
     generate_vmap_rule = True  # forward and backward are plain tensor code: torch.func may transform them
@@ -112,12 +112,16 @@ class _EdgeMessages(torch.autograd.Function):
     def setup_context(ctx, inputs, output) -> None:  # separate from forward, as torch.func needs
         _, arg1, arg2, has_neighbour = output
         ctx.mark_non_differentiable(arg1, arg2, has_neighbour)
-        ctx.save_for_backward(arg1, arg2, has_neighbour)
+        # node numbers below 256 kept in one byte each instead of eight
+        small = inputs[0].shape[-2] <= 256
+        ctx.save_for_backward(*((arg1.to(torch.uint8), arg2.to(torch.uint8)) if small else (arg1, arg2)),
+                              has_neighbour)
         ctx.shape = inputs[0].shape
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor, *_):  # no gradient flows through the indices and the mask
         arg1, arg2, has_neighbour = ctx.saved_tensors
+        arg1, arg2 = arg1.long(), arg2.long()
         grad = torch.where(has_neighbour, grad, 0.0)
         C = grad.shape[-1] // 2
         g_own, g_others = grad[..., :C], grad[..., C:]
@@ -140,12 +144,19 @@ class GraphGRU(nn.Module):
             output zeros either way, so this saves their time and memory) at the price of one
             device synchronisation per call (counting them); False runs every slot, the plain path
             it is tested against. Default True.
+        lean (bool): while training with gradients on a CPU, :meth:`encode` runs the GRU with its
+            backward pass written out (:func:`~omm_pem.gru_recompute.gru_sequence`,
+            ``keep="gates"``), which keeps four (R, H) gate tensors per step for it instead of the
+            seven of ``nn.GRU``'s recorded steps: about a quarter less of the GRU's memory at
+            about the same speed. Outputs and gradients equal to rounding (tested). False runs
+            ``nn.GRU``, the plain path; on CUDA ``nn.GRU`` (cuDNN's fused GRU) runs either way.
+            Default True.
         recompute (bool): while training with gradients, :meth:`encode` keeps only the GRU's
             input sequence, initial state and outputs for the backward pass and recomputes each
-            step's gates there (:func:`~omm_pem.gru_recompute.gru_sequence`) instead of holding
-            them from the forward to the backward pass: about a sixth of the memory for one more
-            product with the recurrent weights per step. The outputs are bit for bit the same,
-            the gradients equal to rounding (tested). Default False.
+            step's gates there (:func:`~omm_pem.gru_recompute.gru_sequence`, ``keep="outputs"``)
+            instead of holding them from the forward to the backward pass: about a quarter of the
+            memory of ``nn.GRU`` for two more products with the weights. The outputs are bit for
+            bit those of ``nn.GRU``, the gradients equal to rounding (tested). Default False.
 
     Shape:
         - v: (B, T, E, C) for :meth:`encode`, (B, E, C) for :meth:`step`
@@ -167,12 +178,13 @@ class GraphGRU(nn.Module):
         learn_init: bool = True,
         pack_nodes: bool = True,
         recompute: bool = False,
+        lean: bool = True,
     ) -> None:
         super().__init__()
         if message not in ("dense", "pyg"):
             raise ValueError(f"message: expected 'dense' or 'pyg', got {message!r}")
         self.in_channels, self.hidden_channels, self.message = in_channels, hidden_channels, message
-        self.pack_nodes, self.recompute = pack_nodes, recompute
+        self.pack_nodes, self.recompute, self.lean = pack_nodes, recompute, lean
         self.gru = nn.GRU(2 * in_channels, hidden_channels, batch_first=True)
         self.init = nn.Linear(2 * in_channels, hidden_channels) if learn_init else None
         self._conv = None
@@ -233,8 +245,9 @@ class GraphGRU(nn.Module):
         rows = self.packed_rows(node_mask)
         if rows is not None:  # the real nodes' sequences only
             out_r, last_r = self._sequence(seq.index_select(0, rows), h0.index_select(1, rows))
-            out = out_r.new_zeros(B * E, T, self.hidden_channels).index_copy(0, rows, out_r)
-            last = last_r.new_zeros(1, B * E, self.hidden_channels).index_copy(1, rows, last_r)
+            # index_put_ keeps only the rows for backward (index_copy would keep out_r and last_r)
+            out = out_r.new_zeros(B * E, T, self.hidden_channels).index_put_((rows,), out_r)
+            last = last_r.new_zeros(B * E, self.hidden_channels).index_put_((rows,), last_r[0]).unsqueeze(0)
             return out.view(B, E, T, -1).transpose(1, 2), last.view(B, E, -1)
         out, last = self._sequence(seq, h0)
         keep = node_mask[:, None, :, None]
@@ -242,9 +255,13 @@ class GraphGRU(nn.Module):
         return out, torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
 
     def _sequence(self, seq: torch.Tensor, h0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The GRU over (rows, T, 2C) sequences, its gates recomputed in backward when ``recompute``."""
-        if self.recompute and self.training and torch.is_grad_enabled() and seq.shape[1] > 0:
-            return gru_sequence(self.gru, seq, h0)
+        """The GRU over (rows, T, 2C) sequences; in training, its backward pass written out where
+        ``recompute`` (gates recomputed) or ``lean`` (on a CPU: gates kept) asks for it."""
+        if self.training and torch.is_grad_enabled() and seq.shape[1] > 0:
+            if self.recompute:
+                return gru_sequence(self.gru, seq, h0, keep="outputs")
+            if self.lean and seq.device.type == "cpu":
+                return gru_sequence(self.gru, seq, h0, keep="gates")
         return self.gru(seq, h0)
 
     def step(

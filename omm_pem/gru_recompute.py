@@ -1,10 +1,17 @@
-r"""A one-layer GRU over whole sequences that keeps only its inputs and outputs for the backward pass.
+r"""A one-layer GRU over whole sequences whose backward pass is written out, keeping less than ``nn.GRU``.
 
-PyTorch's GRU on a CPU records every step's gates for the backward pass: about seven (R, H) tensors
-per step and sequence row, several times the size of the outputs. :func:`gru_sequence` runs the same
-GRU without recording, keeps the input sequence x, the initial state h⁰ and the outputs h¹…h^T, and
-recomputes each step's gates from them in the backward pass. With ``gi = W_ih x_t + b_ih`` and
-``gh = W_hh h^{t-1} + b_hh``, each split into their r, z, n thirds (PyTorch's layout):
+PyTorch's GRU on a CPU records every step's operations for the backward pass: about seven (R, H)
+tensors per step and sequence row, several times the size of the outputs. :func:`gru_sequence`
+runs the same GRU and keeps, beside the input sequence x, the initial state h⁰ and the outputs
+h¹…h^T, either
+
+- ``keep="gates"``: the four (R, H) tensors per step that the backward pass reads (r, z, n and the
+  n third of ``W_hh h^{t-1} + b_hh``), and no more work; or
+- ``keep="outputs"``: nothing else, recomputing each step's gates from x and the outputs in the
+  backward pass (two more products with the weights, taken over all steps at once).
+
+With ``gi = W_ih x_t + b_ih`` and ``gh = W_hh h^{t-1} + b_hh``, each split into their r, z, n
+thirds (PyTorch's layout):
 
 .. math::
     r = \sigma(gi_r + gh_r),\quad z = \sigma(gi_z + gh_z),\quad n = \tanh(gi_n + r \odot gh_n),\quad
@@ -20,10 +27,12 @@ and, for an incoming gradient δ of h^t,
     \partial gi = [\delta_r, \delta_z, \delta_n],\quad \partial gh = [\delta_r, \delta_z, \delta_n \odot r],\quad
     \partial h^{t-1} = \delta \odot z + \partial gh\, W_{hh}
 
-The products with the weights are taken once over all steps (W_ih x and the weight gradients), so
-the per-step work in the backward pass is one recomputed ``W_hh h^{t-1}`` and one ``∂gh W_hh``.
-The forward pass is PyTorch's own GRU, so the outputs are bit for bit those of ``nn.GRU``; the
-gradients agree with autograd through ``nn.GRU`` to rounding (``tests/test_gru_recompute.py``).
+The weight gradients and ``∂x`` are products taken once over all steps; per step the backward pass
+takes one ``∂gh W_hh`` (and, recomputing, reads the gates of a recomputed ``W_hh h^{t-1}``).
+With ``keep="outputs"`` the forward pass is PyTorch's own GRU, so the outputs are bit for bit those
+of ``nn.GRU``; with ``keep="gates"`` it runs the steps of PyTorch's CPU GRU cell in the same order
+(outputs equal to rounding). The gradients agree with autograd through ``nn.GRU`` to rounding
+(``tests/test_gru_recompute.py``).
 """
 
 from __future__ import annotations
@@ -31,17 +40,25 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["gru_sequence"]
+__all__ = ["gru_sequence", "KEEP_CHOICES"]
+
+#: What :func:`gru_sequence` keeps for the backward pass beside x, h⁰ and the outputs.
+KEEP_CHOICES = ("gates", "outputs")
 
 
-def gru_sequence(gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``gru(x, h0)`` for a one-layer, unidirectional, batch-first ``nn.GRU`` with biases, keeping
-    only ``x``, ``h0`` and the outputs for the backward pass.
+def gru_sequence(
+    gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, keep: str = "outputs"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``gru(x, h0)`` for a one-layer, unidirectional, batch-first ``nn.GRU`` with biases, with the
+    backward pass written out.
 
     Args:
         gru (nn.GRU): the weights; ``num_layers=1``, ``batch_first=True``, ``bias=True``.
         x (Tensor): (R, T, I) input sequences.
         h0 (Tensor): (1, R, H) initial states.
+        keep (str): ``"outputs"`` (default) keeps only ``x``, ``h0`` and the outputs for the
+            backward pass and recomputes the gates there; ``"gates"`` also keeps four (R, T, H)
+            gate tensors and recomputes nothing.
 
     Returns:
         tuple[Tensor, Tensor]: outputs (R, T, H) and the last state (1, R, H), as ``gru(x, h0)``.
@@ -50,18 +67,22 @@ def gru_sequence(gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor) -> tuple[torch.
         raise ValueError(
             f"gru: expected a one-layer, unidirectional, batch-first GRU with biases, got {gru}"
         )
+    if keep not in KEEP_CHOICES:
+        raise ValueError(f"keep: expected one of {KEEP_CHOICES}, got {keep!r}")
     if x.dim() != 3 or x.shape[-1] != gru.input_size:
         raise ValueError(f"x: expected (R, T, {gru.input_size}), got {tuple(x.shape)}")
     if x.shape[1] == 0:
         raise ValueError("x: expected at least one step, got T = 0")
     if h0.shape != (1, x.shape[0], gru.hidden_size):
         raise ValueError(f"h0: expected (1, {x.shape[0]}, {gru.hidden_size}), got {tuple(h0.shape)}")
-    out = _RecomputedGRU.apply(x, h0, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+    weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+    function = _GatesKeptGRU if keep == "gates" else _RecomputedGRU
+    out = function.apply(x, h0, *weights)
     return out, out[:, -1].unsqueeze(0)
 
 
 class _RecomputedGRU(torch.autograd.Function):
-    """x (R, T, I), h0 (1, R, H) and the four GRU tensors -> outputs (R, T, H)."""
+    """x (R, T, I), h0 (1, R, H) and the four GRU tensors -> outputs (R, T, H); keeps x, h0, out."""
 
     @staticmethod
     def forward(ctx, x, h0, w_ih, w_hh, b_ih, b_hh):
@@ -73,40 +94,103 @@ class _RecomputedGRU(torch.autograd.Function):
     def backward(ctx, grad_out):
         x, h0, out, w_ih, w_hh, b_ih, b_hh = ctx.saved_tensors
         R, T, H = out.shape
-        flat_x = x.reshape(R * T, -1)
-        prev = torch.cat([h0[0].unsqueeze(1), out[:, :-1]], dim=1)  # h^{t-1}, (R, T, H)
-        flat_prev = prev.reshape(R * T, H)
-        # Both products of every step at once (all h^{t-1} are known); the gates step by step below.
-        gi = torch.addmm(b_ih, flat_x, w_ih.t()).view(R, T, 3 * H)
-        gh = torch.addmm(b_hh, flat_prev, w_hh.t()).view(R, T, 3 * H)
-        d_gh = torch.empty_like(gh)  # ∂gh of every step; ∂gi equals it but for the n third, d_in
-        d_in = out.new_empty(R, T, H)
-        delta = grad_out[:, -1]  # δ of h^T
-        for t in range(T - 1, -1, -1):
-            rz = torch.sigmoid(gi[:, t, : 2 * H] + gh[:, t, : 2 * H])
-            r, z, h_n = rz[:, :H], rz[:, H:], gh[:, t, 2 * H :]
-            n = torch.tanh(torch.addcmul(gi[:, t, 2 * H :], r, h_n))
-            slope = torch.addcmul(rz, rz, rz, value=-1.0)  # σ' = σ (1 − σ), for r and z at once
-            torch.mul(delta - delta * z, 1.0 - n * n, out=d_in[:, t])  # δ_n
-            torch.mul(d_in[:, t], r, out=d_gh[:, t, 2 * H :])
-            torch.mul(d_in[:, t] * h_n, slope[:, :H], out=d_gh[:, t, :H])  # δ_r
-            torch.mul(delta * (prev[:, t] - n), slope[:, H:], out=d_gh[:, t, H : 2 * H])  # δ_z
-            delta = torch.addmm(delta * z, d_gh[:, t], w_hh)  # δ of h^{t-1}: through z and the product
-            if t > 0:
-                delta += grad_out[:, t - 1]  # and from the output h^{t-1}
-        del gi, gh
-        flat_gh = d_gh.view(R * T, 3 * H)
-        d_rz, d_in = flat_gh[:, : 2 * H], d_in.view(R * T, H)
-        grad_x = grad_w_ih = grad_w_hh = grad_b_ih = grad_b_hh = None
-        if ctx.needs_input_grad[0]:
-            grad_x = torch.addmm(d_in @ w_ih[2 * H :], d_rz, w_ih[: 2 * H]).view_as(x)
-        if ctx.needs_input_grad[2]:
-            grad_w_ih = torch.cat([d_rz.t() @ flat_x, d_in.t() @ flat_x])
-        if ctx.needs_input_grad[3]:
-            grad_w_hh = flat_gh.t() @ flat_prev
-        if ctx.needs_input_grad[4]:
-            grad_b_ih = torch.cat([d_rz.sum(0), d_in.sum(0)])
-        if ctx.needs_input_grad[5]:
-            grad_b_hh = flat_gh.sum(0)
-        grad_h0 = delta.unsqueeze(0) if ctx.needs_input_grad[1] else None
-        return grad_x, grad_h0, grad_w_ih, grad_w_hh, grad_b_ih, grad_b_hh
+        steps = _step_major(x)
+        prev = torch.cat([h0, out.transpose(0, 1)[:-1]])  # h^{t-1} of every step, (T, R, H)
+        # Both products of every step at once (all h^{t-1} are known); the gates step by step.
+        gates = _recomputed_gates(torch.addmm(b_ih, steps, w_ih.t()).view(T, R, 3 * H),
+                                  torch.addmm(b_hh, prev.view(T * R, H), w_hh.t()).view(T, R, 3 * H))
+        d_gh, d_in, d_h0 = _through_time(grad_out, prev, w_hh, gates)
+        del gates  # and with it both products, before the weight gradients
+        return _gradients(ctx, steps, prev, w_ih, d_gh, d_in, d_h0)
+
+
+class _GatesKeptGRU(torch.autograd.Function):
+    """x (R, T, I), h0 (1, R, H) and the four GRU tensors -> outputs (R, T, H); keeps x (step-major),
+    h0, the outputs and, per step, r and z (T, R, 2H), n and gh_n (T, R, H each)."""
+
+    @staticmethod
+    def forward(ctx, x, h0, w_ih, w_hh, b_ih, b_hh):
+        R, T, _ = x.shape
+        H = w_hh.shape[1]
+        # PyTorch's CPU GRU cell, step by step, over step-major tensors (every step's rows contiguous):
+        # the input products of all steps at once, then per step the recurrent product and the gates
+        steps = _step_major(x)
+        gi = torch.addmm(b_ih, steps, w_ih.t()).view(T, R, 3 * H)
+        out, n, h_n = x.new_empty(T, R, H), x.new_empty(T, R, H), x.new_empty(T, R, H)
+        rz = x.new_empty(T, R, 2 * H)
+        h = h0[0]
+        for t in range(T):
+            gh = torch.addmm(b_hh, h, w_hh.t())  # (R, 3H)
+            torch.add(gh[:, : 2 * H], gi[t, :, : 2 * H], out=rz[t]).sigmoid_()
+            h_n[t] = gh[:, 2 * H :]
+            torch.tanh(torch.addcmul(gi[t, :, 2 * H :], gh[:, 2 * H :], rz[t, :, :H]), out=n[t])
+            h = torch.addcmul(n[t], h - n[t], rz[t, :, H:], out=out[t])  # (h - n) z + n
+        ctx.save_for_backward(steps, h0, out, w_ih, w_hh, rz, n, h_n)
+        return out.transpose(0, 1)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        steps, h0, out, w_ih, w_hh, rz, n, h_n = ctx.saved_tensors
+        prev = torch.cat([h0, out[:-1]])
+        d_gh, d_in, d_h0 = _through_time(grad_out, prev, w_hh, lambda t: (rz[t], n[t], h_n[t]))
+        return _gradients(ctx, steps, prev, w_ih, d_gh, d_in, d_h0)
+
+
+def _recomputed_gates(gi: torch.Tensor, gh: torch.Tensor):
+    """``gates(t)`` for :func:`_through_time` from both products of every step, (T, R, 3H) each."""
+    H = gh.shape[-1] // 3
+
+    def gates(t):
+        rz = torch.sigmoid(gi[t, :, : 2 * H] + gh[t, :, : 2 * H])
+        h_n = gh[t, :, 2 * H :]
+        return rz, torch.tanh(torch.addcmul(gi[t, :, 2 * H :], rz[:, :H], h_n)), h_n
+
+    return gates
+
+
+def _step_major(x: torch.Tensor) -> torch.Tensor:
+    """(R, T, I) -> (T·R, I): the rows of each step together."""
+    return x.transpose(0, 1).reshape(-1, x.shape[-1])
+
+
+def _through_time(grad_out, prev, w_hh, gates):
+    """Back through the steps, from the last: ∂gh (T, R, 3H) and ∂gi_n (T, R, H) of every step
+    and ∂h⁰ (R, H), given the outputs' gradient (R, T, H), the states h^{t-1} of every step
+    ``prev`` (T, R, H) and ``gates(t)``: step t's r and z (R, 2H), n and gh_n (R, H each)."""
+    T, R, H = prev.shape
+    d_gh = prev.new_empty(T, R, 3 * H)  # ∂gh of every step; ∂gi equals it but for the n third, d_in
+    d_in = prev.new_empty(T, R, H)
+    delta = grad_out[:, -1]  # δ of h^T
+    for t in range(T - 1, -1, -1):
+        rz, n, h_n = gates(t)
+        r, z = rz[:, :H], rz[:, H:]
+        slope = torch.addcmul(rz, rz, rz, value=-1.0)  # σ' = σ (1 − σ), for r and z at once
+        torch.mul(delta - delta * z, 1.0 - n * n, out=d_in[t])  # δ_n
+        torch.mul(d_in[t], r, out=d_gh[t, :, 2 * H :])
+        torch.mul(d_in[t] * h_n, slope[:, :H], out=d_gh[t, :, :H])  # δ_r
+        torch.mul(delta * (prev[t] - n), slope[:, H:], out=d_gh[t, :, H : 2 * H])  # δ_z
+        delta = torch.addmm(delta * z, d_gh[t], w_hh)  # δ of h^{t-1}: through z and the product
+        if t > 0:
+            delta += grad_out[:, t - 1]  # and from the output h^{t-1}
+    return d_gh, d_in, delta
+
+
+def _gradients(ctx, steps, prev, w_ih, d_gh, d_in, d_h0):
+    """The gradients of (x, h0, w_ih, w_hh, b_ih, b_hh) from :func:`_through_time`'s, with the input
+    ``steps`` step-major (T·R, I): products over all steps at once."""
+    T, R, H = prev.shape
+    flat_gh = d_gh.view(T * R, 3 * H)
+    d_rz, d_in = flat_gh[:, : 2 * H], d_in.view(T * R, H)
+    grad_x = grad_w_ih = grad_w_hh = grad_b_ih = grad_b_hh = None
+    if ctx.needs_input_grad[0]:
+        grad_x = torch.addmm(d_in @ w_ih[2 * H :], d_rz, w_ih[: 2 * H]).view(T, R, -1).transpose(0, 1)
+    if ctx.needs_input_grad[2]:
+        grad_w_ih = torch.cat([d_rz.t() @ steps, d_in.t() @ steps])
+    if ctx.needs_input_grad[3]:
+        grad_w_hh = flat_gh.t() @ prev.view(T * R, H)
+    if ctx.needs_input_grad[4]:
+        grad_b_ih = torch.cat([d_rz.sum(0), d_in.sum(0)])
+    if ctx.needs_input_grad[5]:
+        grad_b_hh = flat_gh.sum(0)
+    grad_h0 = d_h0.unsqueeze(0) if ctx.needs_input_grad[1] else None
+    return grad_x, grad_h0, grad_w_ih, grad_w_hh, grad_b_ih, grad_b_hh

@@ -348,7 +348,7 @@ class PoseEnsembleModule(nn.Module):
             bps_products=bps_products,
         )
         if pack:
-            out = out.index_copy(0, keep, refined)
+            out = out.index_put_((keep,), refined)  # index_copy would keep ``refined`` for backward
         else:
             out = torch.where(rows[:, None], refined, 0.0)
         return out.view(B, S, N, -1)

@@ -98,33 +98,75 @@ def test_whole_window_encoding_equals_stepping(data, packed):
     assert not h[~mask].any()
 
 
-@given(graphs(), st.booleans())
-def test_recomputing_the_gru_changes_neither_outputs_nor_gradients(data, pack):
-    """``recompute=True`` keeps only the GRU's inputs and outputs for the backward pass: the outputs are
-    bit for bit those of the plain path, the gradients (inputs and parameters) equal to rounding,
-    and outside training nothing is recomputed."""
+@pytest.mark.parametrize("written", ["lean", "recompute"])
+@given(data=graphs(), pack=st.booleans())
+def test_written_gru_backward_changes_neither_outputs_nor_gradients(written, data, pack):
+    """``lean=True`` (four gates kept per step) and ``recompute=True`` (only the GRU's inputs and
+    outputs kept) against ``nn.GRU`` (``lean=False``): the outputs equal (bit for bit where the
+    forward pass is PyTorch's own GRU, recomputing), the gradients of the inputs and parameters
+    equal to rounding, and never more kept for the backward pass."""
     v, mask = data
     torch.manual_seed(1)
-    plain = GraphGRU(5, 7, pack_nodes=pack)
-    lean = GraphGRU(5, 7, pack_nodes=pack, recompute=True)
-    lean.load_state_dict(plain.state_dict())
+    plain = GraphGRU(5, 7, pack_nodes=pack, lean=False)
+    other = GraphGRU(5, 7, pack_nodes=pack, lean=written == "lean", recompute=written == "recompute")
+    other.load_state_dict(plain.state_dict())
     x, y = v.clone().requires_grad_(True), v.clone().requires_grad_(True)
-    (a, ha), (b, hb) = plain.encode(x, mask), lean.encode(y, mask)
-    assert torch.equal(a, b) and torch.equal(ha, hb)
-    assert b.grad_fn is not None
+    (a, ha), (b, hb) = plain.encode(x, mask), other.encode(y, mask)
+    if written == "recompute":
+        assert torch.equal(a, b) and torch.equal(ha, hb)
+    torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(hb, ha, rtol=1e-5, atol=1e-6)
     (a.square().sum() + ha.sum()).backward()
     (b.square().sum() + hb.sum()).backward()
-    torch.testing.assert_close(x.grad, y.grad, rtol=1e-5, atol=1e-6)
-    for p, q in zip(plain.parameters(), lean.parameters(), strict=True):
-        torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-6)
-    saved = []
-    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
-        lean.encode(y, mask)
-    held_lean = sum(saved)
-    saved.clear()
-    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
-        plain.encode(x, mask)
-    assert held_lean <= sum(saved)  # never more; how much less: tests/test_gru_recompute.py
+    torch.testing.assert_close(y.grad, x.grad, rtol=1e-5, atol=1e-6)
+    for p, q in zip(plain.parameters(), other.parameters(), strict=True):
+        torch.testing.assert_close(q.grad, p.grad, rtol=1e-5, atol=1e-6)
+    assert _held(other, y, mask) <= _held(plain, x, mask)  # how much less: tests/test_gru_recompute.py
+
+
+def _held(gru: GraphGRU, v: torch.Tensor, mask: torch.Tensor) -> int:
+    """Values that ``gru.encode`` keeps for the backward pass, each storage once, parameters not."""
+    params = {p.untyped_storage().data_ptr() for p in gru.parameters()}
+    kept = {}
+
+    def pack(t):
+        storage = t.untyped_storage()
+        if storage.data_ptr() not in params:
+            kept[storage.data_ptr()] = storage.nbytes() // t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        gru.encode(v, mask)
+    return sum(kept.values())
+
+
+def test_lean_gru_runs_only_where_it_keeps_less():
+    """``lean`` applies in training with gradients: in evaluation or without gradients the GRU is
+    ``nn.GRU``'s forward pass, and the lean path keeps less than ``nn.GRU`` for the same window."""
+    torch.manual_seed(0)
+    v, mask = torch.randn(3, 6, 4, 5, requires_grad=True), torch.ones(3, 4, dtype=torch.bool)
+    lean, plain = GraphGRU(5, 7), GraphGRU(5, 7, lean=False)
+    plain.load_state_dict(lean.state_dict())
+    assert _held(lean, v, mask) < _held(plain, v, mask)
+    with torch.no_grad():
+        assert torch.equal(lean.encode(v, mask)[0], plain.encode(v, mask)[0])
+    lean.eval(), plain.eval()
+    assert torch.equal(lean.encode(v, mask)[0], plain.encode(v, mask)[0])
+
+
+def test_packed_encoding_keeps_only_indices_to_put_the_rows_back():
+    """Putting the real nodes' rows back into every slot keeps only their indices for the backward
+    pass, not the (R, T, H) outputs of the real nodes (``nn.GRU`` itself keeps its steps' (R, H)
+    tensors, none of that size)."""
+    torch.manual_seed(0)
+    B, T, E, H = 2, 5, 4, 7
+    mask = torch.tensor([[True, False, True, True], [False, True, False, True]])
+    v = torch.randn(B, T, E, 5, requires_grad=True)
+    gru = GraphGRU(5, H, lean=False)
+    sizes = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: sizes.append(t.numel()) or t, lambda t: t):
+        out, _ = gru.encode(v, mask)
+    assert out.grad_fn is not None and int(mask.sum()) * T * H not in sizes
 
 
 @given(graphs())

@@ -1,9 +1,13 @@
-"""``gru_sequence``: PyTorch's GRU whose gates are recomputed in the backward pass.
+"""``gru_sequence``: PyTorch's GRU with its backward pass written out, keeping four gates per step
+(``keep="gates"``) or recomputing them (``keep="outputs"``).
 
-Proven against autograd through ``nn.GRU``: the outputs bit for bit, the gradients of the input,
-the initial state and all four weight tensors to rounding (and by finite differences in float64);
-and what it keeps for the backward pass is exactly its input, initial state and outputs.
+Proven against autograd through ``nn.GRU``: the outputs (bit for bit where recomputing, whose
+forward pass is PyTorch's), the gradients of the input, the initial state and all four weight
+tensors to rounding (and by finite differences in float64); and what it keeps for the backward
+pass is exactly its input, initial state and outputs, and the four gates per step where asked.
 """
+
+import functools
 
 import pytest
 import torch
@@ -11,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
 
-from omm_pem.gru_recompute import gru_sequence
+from omm_pem.gru_recompute import KEEP_CHOICES, gru_sequence
 
 
 def _case(R, T, I, H, seed, dtype=torch.float32):
@@ -31,32 +35,37 @@ def _grads(fn, gru, x, h0, weight):
     return out.detach(), last.detach(), [t.grad.clone() for t in (x, h0, *gru.parameters())]
 
 
+@pytest.mark.parametrize("keep", KEEP_CHOICES)
 @settings(max_examples=25, deadline=None)
 @given(st.integers(1, 5), st.integers(1, 6), st.integers(1, 6), st.integers(1, 6), st.integers(0, 2**16))
-def test_equals_autograd_through_nn_gru(R, T, I, H, seed):
-    """Same outputs bit for bit, same gradients to rounding, for any sizes."""
+def test_equals_autograd_through_nn_gru(keep, R, T, I, H, seed):
+    """Same outputs (bit for bit where recomputing), same gradients to rounding, for any sizes."""
     gru, x, h0, weight = _case(R, T, I, H, seed)
     out_a, last_a, grads_a = _grads(lambda g, a, b: g(a, b), gru, x, h0, weight)
-    out_b, last_b, grads_b = _grads(gru_sequence, gru, x, h0, weight)
-    assert torch.equal(out_a, out_b) and torch.equal(last_a, last_b)
+    out_b, last_b, grads_b = _grads(functools.partial(gru_sequence, keep=keep), gru, x, h0, weight)
+    if keep == "outputs":
+        assert torch.equal(out_a, out_b) and torch.equal(last_a, last_b)
+    torch.testing.assert_close(out_b, out_a, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(last_b, last_a, rtol=1e-6, atol=1e-6)
     for a, b in zip(grads_a, grads_b, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
 
 
 class _Wrapped(nn.Module):
-    def __init__(self, gru):
+    def __init__(self, gru, keep):
         super().__init__()
-        self.gru = gru
+        self.gru, self.keep = gru, keep
 
     def forward(self, x, h0):
-        out, last = gru_sequence(self.gru, x, h0)
+        out, last = gru_sequence(self.gru, x, h0, keep=self.keep)
         return out.sin().sum() + last.sum()
 
 
-def test_gradients_by_finite_differences():
+@pytest.mark.parametrize("keep", KEEP_CHOICES)
+def test_gradients_by_finite_differences(keep):
     """float64 gradcheck of every input: x, h0 and the four GRU tensors."""
     gru, x, h0, _ = _case(3, 4, 5, 4, 0, torch.float64)
-    wrapped = _Wrapped(gru)
+    wrapped = _Wrapped(gru, keep)
     names = [name for name, _ in wrapped.named_parameters()]
     weights = tuple(p.detach().clone().requires_grad_(True) for p in wrapped.parameters())
 
@@ -66,8 +75,9 @@ def test_gradients_by_finite_differences():
     assert torch.autograd.gradcheck(f, (x, h0, *weights))
 
 
-def test_keeps_only_inputs_and_outputs_for_the_backward_pass():
-    """What the point of it is: per row, x, h0 and the outputs, never a step's gates."""
+def test_keeps_only_inputs_outputs_and_the_gates_asked_for():
+    """What the point of it is: per row, x, h0 and the outputs, and with ``keep="gates"`` r, z, n
+    and gh_n of every step; never more."""
     R, T, I, H = 4, 9, 6, 5
     gru, x, h0, _ = _case(R, T, I, H, 0)
     params = {p.data_ptr() for p in gru.parameters()}
@@ -85,7 +95,8 @@ def test_keeps_only_inputs_and_outputs_for_the_backward_pass():
         return sum(kept)
 
     assert held(gru_sequence) == R * T * I + R * H + R * T * H
-    assert held(lambda g, a, b: g(a, b)) > 3 * R * T * H  # nn.GRU keeps gates for every step
+    assert held(functools.partial(gru_sequence, keep="gates")) == R * T * I + R * H + 5 * R * T * H
+    assert held(lambda g, a, b: g(a, b)) > 6 * R * T * H  # nn.GRU keeps more for every step
 
 
 @pytest.mark.parametrize(
@@ -101,3 +112,8 @@ def test_keeps_only_inputs_and_outputs_for_the_backward_pass():
 def test_bad_input_is_named(make, x_shape, h_shape, match):
     with pytest.raises(ValueError, match=match):
         gru_sequence(make(), torch.randn(x_shape), torch.randn(h_shape))
+
+
+def test_bad_keep_is_named():
+    with pytest.raises(ValueError, match=r"keep: expected one of \('gates', 'outputs'\), got 'all'"):
+        gru_sequence(nn.GRU(3, 4, batch_first=True), torch.randn(2, 3, 3), torch.randn(1, 2, 4), keep="all")

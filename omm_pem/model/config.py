@@ -40,6 +40,10 @@ class ForecasterConfig:
         pack_objects: run Φ on real objects only.
         bps_table: Φ takes its products with each window's BPS once per object
             (``PoseEnsembleModule(bps_table=True)``); False repeats them for every frame and side.
+        lean_gru: in training on a CPU, the graph GRUs run with their backward pass written out,
+            keeping four gate tensors per step for it instead of ``nn.GRU``'s seven
+            (``GraphGRU(lean=True)``): less memory at about the same speed; the results are the
+            same to rounding. False runs ``nn.GRU``.
         recompute_gru: the graph GRUs keep only their inputs and outputs for the backward pass
             and recompute their gates there (``GraphGRU(recompute=True)``): less memory in
             training for some more time; the results are the same. Off by default: on a GPU,
@@ -74,6 +78,7 @@ class ForecasterConfig:
     message: str = "dense"
     pack_objects: bool = True
     bps_table: bool = True
+    lean_gru: bool = True
     recompute_gru: bool = False
     recompute_refiner: bool = False
 

@@ -104,10 +104,12 @@ class BimanualForecaster(nn.Module):
         self.config = c = config or ForecasterConfig()
         if not c.bimanual_input:
             self.rec_encoder = NodeEncoder(c)
-            self.rec_gru = GraphGRU(c.node_dim, c.hidden, message=c.message, recompute=c.recompute_gru)  # F_enc
+            self.rec_gru = GraphGRU(c.node_dim, c.hidden, message=c.message, recompute=c.recompute_gru,
+                                    lean=c.lean_gru)  # F_enc
             self.rec_heads = StageHeads(c, displacement=False)
         self.fc_encoder = NodeEncoder(c)
-        self.fc_gru = GraphGRU(c.node_dim, c.hidden, message=c.message, recompute=c.recompute_gru)  # F_dec
+        self.fc_gru = GraphGRU(c.node_dim, c.hidden, message=c.message, recompute=c.recompute_gru,
+                               lean=c.lean_gru)  # F_dec
         self.fc_heads = StageHeads(c, displacement=True)
 
     # -- public -----------------------------------------------------------------------------
