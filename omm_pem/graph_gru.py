@@ -131,6 +131,13 @@ class _EdgeMessages(torch.autograd.Function):
         return dv.sum_to_size(ctx.shape), None  # over the leading dimensions node_mask broadcast
 
 
+def _transformed(t: torch.Tensor) -> bool:
+    """Whether ``t`` is seen through a ``torch.func`` transform (grad, vmap, ...), which the written
+    GRU backward passes do not support: there the GRU is ``nn.GRU``."""
+    wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None)
+    return bool(wrapped(t)) if wrapped is not None else False
+
+
 class GraphGRU(nn.Module):
     r"""EdgeConv (max) over the complete entity graph followed by a GRU (eqs. 1, 9).
 
@@ -150,6 +157,7 @@ class GraphGRU(nn.Module):
             seven of ``nn.GRU``'s recorded steps: about a quarter less of the GRU's memory at
             about the same speed. Outputs and gradients equal to rounding (tested). False runs
             ``nn.GRU``, the plain path; on CUDA ``nn.GRU`` (cuDNN's fused GRU) runs either way.
+            Under a ``torch.func`` transform (per-sample gradients, say) ``nn.GRU`` runs.
             Default True.
         recompute (bool): while training with gradients, :meth:`encode` keeps only the GRU's
             input sequence, initial state and outputs for the backward pass and recomputes each
@@ -257,7 +265,7 @@ class GraphGRU(nn.Module):
     def _sequence(self, seq: torch.Tensor, h0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The GRU over (rows, T, 2C) sequences; in training, its backward pass written out where
         ``recompute`` (gates recomputed) or ``lean`` (on a CPU: gates kept) asks for it."""
-        if self.training and torch.is_grad_enabled() and seq.shape[1] > 0:
+        if self.training and torch.is_grad_enabled() and seq.shape[1] > 0 and not _transformed(seq):
             if self.recompute:
                 return gru_sequence(self.gru, seq, h0, keep="outputs")
             if self.lean and seq.device.type == "cpu":

@@ -154,6 +154,25 @@ def test_lean_gru_runs_only_where_it_keeps_less():
     assert torch.equal(lean.encode(v, mask)[0], plain.encode(v, mask)[0])
 
 
+def test_gradients_under_torch_func_equal_autograds():
+    """torch.func.grad and vmap (per-sample gradients) through a training GraphGRU: the written GRU
+    passes step aside for ``nn.GRU`` there, so the transforms work and give autograd's gradients
+    (vmap every slot: packing the real nodes has a data-dependent size, which vmap cannot batch)."""
+    torch.manual_seed(0)
+    v, mask = torch.randn(3, 4, 4, 5), torch.tensor([[True, True, False, True]] * 3)
+    for lean, recompute in ((True, False), (False, True)):
+        gru = GraphGRU(5, 7, lean=lean, recompute=recompute, pack_nodes=False)
+
+        def loss(x, m, gru=gru):
+            return gru.encode(x, m)[0].square().sum()
+
+        x = v.clone().requires_grad_(True)
+        loss(x, mask).backward()
+        torch.testing.assert_close(torch.func.grad(loss)(v, mask), x.grad, rtol=1e-5, atol=1e-6)
+        per_sample = torch.func.vmap(torch.func.grad(loss))(v[:, None], mask[:, None])
+        torch.testing.assert_close(per_sample[:, 0], x.grad, rtol=1e-5, atol=1e-6)
+
+
 def test_packed_encoding_keeps_only_indices_to_put_the_rows_back():
     """Putting the real nodes' rows back into every slot keeps only their indices for the backward
     pass, not the (R, T, H) outputs of the real nodes (``nn.GRU`` itself keeps its steps' (R, H)
