@@ -46,7 +46,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +78,24 @@ def _median_time(fn: Callable[[], Any], device: torch.device, repeats: int, warm
         _sync(device)
         times.append(time.perf_counter() - start)
     return statistics.median(times)
+
+
+def _median_times_in_turn(fns: Sequence[Callable[[], Any]], device: torch.device, repeats: int,
+                          warmup: int) -> list[float]:
+    """:func:`_median_time` of each of ``fns``, their calls taking turns (one each per round), so
+    that a change in the machine's speed during the measurement hits them all alike."""
+    for _ in range(warmup):
+        for fn in fns:
+            fn()
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, kept in zip(fns, times, strict=True):
+            _sync(device)
+            start = time.perf_counter()
+            fn()
+            _sync(device)
+            kept.append(time.perf_counter() - start)
+    return [statistics.median(kept) for kept in times]
 
 
 def matmul_rate(device: torch.device, sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int = 10) -> float:
@@ -351,6 +369,18 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     fast = _median_time(messages_and_gradient(True), device, repeats, warmup)
     slow = _median_time(messages_and_gradient(False), device, repeats, warmup)
     out["messages_written_backward"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+    if device.type == "cpu":  # the lean GRU runs on a CPU only; elsewhere both are nn.GRU
+        plain_gru = GraphGRU(C, H, lean=False).to(device)
+        plain_gru.load_state_dict(gru.state_dict())
+        weights = torch.randn(B, T, E, H, device=device)
+
+        def gru_and_gradients(g: GraphGRU) -> Callable[[], Any]:  # as F_dec's teacher-forced training pass
+            return lambda: torch.autograd.grad((g.encode(x, mask)[0] * weights).sum(), [x, *g.parameters()])
+
+        # in alternating blocks: the host's drift between two long runs would exceed the difference
+        fast, slow = _median_times_in_turn([gru_and_gradients(gru), gru_and_gradients(plain_gru)],
+                                           device, repeats, warmup)
+        out["lean_gru_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
 
     model, batch = _model_and_batch(128, device, **config)
     model.eval()

@@ -36,6 +36,7 @@ def test_every_stable_key_is_reported(result):
     assert 0 < result["train_b128_flop_fraction"] < 2
     assert result["plain_heads_train_b128_flops_per_sample"] < result["train_b128_flops_per_sample"]
     assert set(result["fast_paths"]) == {"whole_window_encoding", "dense_message_passing", "messages_written_backward",
+                                         "lean_gru_training_pass",
                                          "refiner_selected_only_eval", "refiner_folded_eval_b1",
                                          "batched_teacher_forcing",
                                          "bps_table_training_pass"}

@@ -31,6 +31,9 @@ FAST_PATHS = {
     "messages_written_backward": "the dense messages' backward pass written out (two indices per channel "
                                  "kept) against autograd's through them (forward and backward, F_dec's "
                                  "teacher-forced window, batch 128)",
+    "lean_gru_training_pass": "the graph GRU keeping four gate tensors per step (`lean_gru`) against "
+                              "autograd through `nn.GRU` (forward and backward, F_dec's teacher-forced "
+                              "window, batch 128, timed in turn; a path for memory, not for speed)",
     "refiner_selected_only_eval": "evaluation with Φ for the selected object only against Φ for every "
                                   "(side, object) pair (whole model, batch 128)",
     "refiner_folded_eval_b1": "evaluation with Φ's BatchNorms folded into its products (fc1 and skip stacked) "
