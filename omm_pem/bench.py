@@ -68,16 +68,8 @@ def _sync(device: torch.device) -> None:
 
 
 def _median_time(fn: Callable[[], Any], device: torch.device, repeats: int, warmup: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """The median seconds of ``repeats`` calls of ``fn`` after ``warmup`` uncounted ones."""
+    return _median_times_in_turn([fn], device, repeats, warmup)[0]
 
 
 def _median_times_in_turn(fns: Sequence[Callable[[], Any]], device: torch.device, repeats: int,
@@ -377,7 +369,7 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
         def gru_and_gradients(g: GraphGRU) -> Callable[[], Any]:  # as F_dec's teacher-forced training pass
             return lambda: torch.autograd.grad((g.encode(x, mask)[0] * weights).sum(), [x, *g.parameters()])
 
-        # in alternating blocks: the host's drift between two long runs would exceed the difference
+        # one call of each in turn: the host's drift between two long runs would exceed the difference
         fast, slow = _median_times_in_turn([gru_and_gradients(gru), gru_and_gradients(plain_gru)],
                                            device, repeats, warmup)
         out["lean_gru_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}

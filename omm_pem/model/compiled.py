@@ -199,7 +199,6 @@ def _compile(method, mode: str):
     return torch.compile(method, mode=mode, dynamic=False, **_OWN_GRAPHS)
 
 
-
 @contextlib.contextmanager
 def shared_equal_constants() -> Iterator[list[str]]:
     """Within the block, TorchInductor gives a new graph constant that equals one the graph already
