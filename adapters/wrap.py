@@ -86,7 +86,7 @@ class StageModules(nn.Module):
         self.omm = self.pem = None
         if omm:
             self.omm = ObjectMotionModule(feature_dim, c.num_classes, c.markers, c.dims, c.head_hidden,
-                                          displacement=displacement)  # fmt: skip
+                                          displacement=displacement, pack_objects=c.pack_objects)  # fmt: skip
             self.omm.pose_head = None  # φ_p is the backbone's own object head (eq. 3 / 11)
         if pem:
             self.pem = PoseEnsembleModule(

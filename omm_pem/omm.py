@@ -19,7 +19,9 @@ object therefore has exactly zero drift. ``tests/test_omm.py`` proves it with hy
 shapes, masks and adversarial proposals, and over a 20-step evaluation rollout.
 
 Padded object slots (``object_mask`` False) output zeros and never influence real slots: every
-operation here is per object.
+operation here is per object. In training φ_c1 and φ_p run on the real objects only
+(``pack_objects``), so padded slots cost no work; the outputs are those of the unpacked module
+(``tests/test_omm.py``).
 """
 
 from __future__ import annotations
@@ -51,6 +53,23 @@ def mlp(
         if i < layers - 1:
             modules.append(act_layer())
     return nn.Sequential(*modules)
+
+
+def _per_object(nets: list[nn.Module], x: torch.Tensor, keep: torch.Tensor | None) -> list[torch.Tensor]:
+    """Each of ``nets`` applied to each object's row of ``x``, (B, N, F) -> (B, N, F'), computed only
+    for the objects ``keep`` (flat indices into B·N; None: all of them), zeros elsewhere.
+
+    The rows are gathered once for all nets, and ``index_put_`` puts the results back: its
+    backward pass keeps only ``keep``, not the results.
+    """
+    if keep is None:
+        return [net(x) for net in nets]
+    rows = x.reshape(-1, x.shape[-1]).index_select(0, keep)  # (M, F)
+    outs = []
+    for net in nets:
+        y = net(rows)  # (M, F')
+        outs.append(y.new_zeros(x.shape[0] * x.shape[1], y.shape[-1]).index_put_((keep,), y).view(*x.shape[:-1], -1))
+    return outs
 
 
 def omm_gate(
@@ -117,6 +136,9 @@ class ObjectMotionModule(nn.Module):
             pose (eq. 11). Default False (positions, eq. 3).
         layers (int): Linear layers in φ_c1 and φ_p. Default 2.
         act_layer (type[nn.Module]): activation between layers. Default ``nn.ReLU``.
+        pack_objects (bool): in training, run φ_c1 and φ_p on the real objects only (one
+            ``nonzero`` per call: a host synchronisation on a GPU). Default True; in evaluation and
+            inside ``torch.compile`` the shapes stay static.
 
     Shape:
         - features: (B, N, F)
@@ -145,11 +167,12 @@ class ObjectMotionModule(nn.Module):
         displacement: bool = False,
         layers: int = 2,
         act_layer: type[nn.Module] = nn.ReLU,
+        pack_objects: bool = True,
     ) -> None:
         super().__init__()
         self.feature_dim, self.label_dim = feature_dim, label_dim
         self.markers, self.dims = markers, dims
-        self.displacement = displacement
+        self.displacement, self.pack_objects = displacement, pack_objects
         self.classifier = mlp(feature_dim + label_dim, hidden, 1, layers, act_layer)  # φ_c1
         self.pose_head = mlp(feature_dim + label_dim, hidden, markers * dims, layers, act_layer)  # φ_p
 
@@ -188,9 +211,15 @@ class ObjectMotionModule(nn.Module):
         if hard is None:
             hard = not self.training
         x = torch.cat([features, labels], dim=-1)  # (B, N, F + L)
-        alpha_logit = self.classifier(x).squeeze(-1)  # (B, N)
-        if proposal is None:
-            proposal = self.pose_head(x).unflatten(-1, (self.markers, self.dims))  # (B, N, K, D)
+        # the real objects only; nonzero has a data-dependent size, so not inside torch.compile
+        pack = self.pack_objects and self.training and not torch.compiler.is_compiling()
+        keep = object_mask.reshape(-1).nonzero().squeeze(1) if pack else None
+        if proposal is None:  # φ_c1 and φ_p
+            alpha_logit, proposal = _per_object([self.classifier, self.pose_head], x, keep)
+            proposal = proposal.unflatten(-1, (self.markers, self.dims))  # (B, N, K, D)
+        else:  # φ_c1 alone
+            (alpha_logit,) = _per_object([self.classifier], x, keep)
+        alpha_logit = alpha_logit.squeeze(-1)  # (B, N)
         if self.displacement:
             proposal = previous + proposal  # eq. 11
         alpha = torch.sigmoid(alpha_logit) if alpha_override is None else alpha_override.to(previous.dtype)

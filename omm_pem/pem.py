@@ -44,15 +44,19 @@ class ContactClassifier(nn.Module):
         label_dim (int): L.
         hidden (int): hidden width. Default 256.
         layers (int): Linear layers. Default 2.
+        pack_objects (bool): in training, compute the logits of the real entities only (the
+            padded objects' are −inf either way; one ``nonzero`` per call). Default True.
 
     Shape:
         - features: (B, N+1, F), labels: (B, N+1, L), sides: (B, S) long, object_mask: (B, N)
         - output: (B, S, N+1) logits; padded objects hold −inf, index N ("no contact") is finite
     """
 
-    def __init__(self, feature_dim: int, label_dim: int, hidden: int = 256, layers: int = 2):
+    def __init__(self, feature_dim: int, label_dim: int, hidden: int = 256, layers: int = 2,
+                 pack_objects: bool = True):  # fmt: skip
         super().__init__()
         self.net = mlp(feature_dim + label_dim + 2, hidden, 1, layers)
+        self.pack_objects = pack_objects
 
     def forward(
         self,
@@ -62,17 +66,24 @@ class ContactClassifier(nn.Module):
         object_mask: torch.Tensor,
     ) -> torch.Tensor:
         B, E, _ = features.shape
+        real = torch.cat([object_mask, object_mask.new_ones(B, 1)], dim=1)  # (B, N+1)
+        # the real entities only; nonzero has a data-dependent size, so not inside torch.compile
+        pack = self.pack_objects and self.training and not torch.compiler.is_compiling()
+        keep = real.reshape(-1).nonzero().squeeze(1) if pack else None  # (M,) flat indices into B·(N+1)
         # The first layer on [g_j, l_j, onehot(s)] is W_e [g_j, l_j] + W_s onehot(s) + b: the entity
         # part is computed once per entity, the side part is a bias per side (column s of W_s), so
         # the (B, S, N+1, F+L+2) input is never built.
         first = self.net[0]
         width = first.in_features - 2
         f = features.shape[-1]
-        if torch.is_grad_enabled():  # W_g g + W_l l: the (B, N+1, F+L) concatenation is never kept
-            entity = torch.addmm(first.bias, features.reshape(B * E, f), first.weight[:, :f].t())
-            entity = entity.addmm_(labels.reshape(B * E, -1), first.weight[:, f:width].t()).view(B, E, -1)
+        g, lab = features.reshape(B * E, f), labels.reshape(B * E, -1)
+        if keep is not None:  # W_g g + W_l l for the real rows, (M, H); g and l are kept, not their rows
+            entity = _rows_product(g, keep, first.weight[:, :f], first.bias)
+            entity = entity + _rows_product(lab, keep, first.weight[:, f:width])
+        elif torch.is_grad_enabled():  # W_g g + W_l l: the (rows, F+L) concatenation is never kept
+            entity = torch.addmm(first.bias, g, first.weight[:, :f].t()).addmm_(lab, first.weight[:, f:width].t())
         else:  # one product is faster
-            entity = F.linear(torch.cat([features, labels], -1), first.weight[:, :width], first.bias)  # (B, N+1, H)
+            entity = F.linear(torch.cat([g, lab], -1), first.weight[:, :width], first.bias)  # (B·(N+1), H)
         w_side = first.weight[:, width:]  # (H, 2): column s is side s's bias
         if torch.is_grad_enabled():
             # A product with the one-hot rather than indexing W_s by the sides: the gradient of an
@@ -85,9 +96,51 @@ class ContactClassifier(nn.Module):
             # template miscompiles when the weights are frozen (torch 2.13, max-autotune: it reads
             # the slice from the weight's first columns; tests/test_compiled.py).
             side_bias = w_side.t()[sides]  # (B, S, H)
-        logits = self.net[1:](entity.unsqueeze(1) + side_bias.unsqueeze(2)).squeeze(-1)  # (B, S, N+1)
-        real = torch.cat([object_mask, object_mask.new_ones(B, 1)], dim=1)  # (B, N+1)
-        return logits.masked_fill(~real.unsqueeze(1), float("-inf"))
+        if keep is None:
+            entity = entity.view(B, E, -1)
+            logits = self.net[1:](entity.unsqueeze(1) + side_bias.unsqueeze(2)).squeeze(-1)  # (B, S, N+1)
+            return logits.masked_fill(~real.unsqueeze(1), float("-inf"))
+        # each kept entity with the side biases of its sample: (M, S, H), then a logit per side
+        hidden = side_bias.index_select(0, keep.div(E, rounding_mode="floor")).add_(entity.unsqueeze(1))
+        rows = self.net[1:](hidden).squeeze(-1)  # (M, S)
+        logits = rows.new_full((B * E, sides.shape[1]), float("-inf")).index_put_((keep,), rows)
+        return logits.view(B, E, -1).transpose(1, 2).contiguous()  # (B, S, N+1)
+
+
+class _RowsProduct(torch.autograd.Function):
+    """``x[keep] @ weight.t() (+ bias)`` whose backward pass keeps ``x`` and ``keep``, not the
+    gathered rows, and gathers them again there: where ``x`` is kept for backward anyway (the GRU
+    features that Ψ also reads), the packed product costs no memory of its own."""
+
+    @staticmethod
+    def forward(x, keep, weight, bias):
+        rows = x.index_select(0, keep)
+        return torch.mm(rows, weight.t()) if bias is None else torch.addmm(bias, rows, weight.t())
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        x, keep, weight, _ = inputs
+        ctx.save_for_backward(x, keep, weight)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, keep, weight = ctx.saved_tensors
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = x.new_zeros(x.shape).index_put_((keep,), grad @ weight)  # keep holds no repeats
+        if ctx.needs_input_grad[2]:
+            grad_w = grad.t() @ x.index_select(0, keep)
+        if ctx.needs_input_grad[3]:
+            grad_b = grad.sum(0)
+        return grad_x, None, grad_w, grad_b
+
+
+def _rows_product(x: torch.Tensor, keep: torch.Tensor, weight: torch.Tensor,
+                  bias: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """(M, out) = x[keep] Wᵀ (+ b) for x (R, in), keep (M,) distinct row indices, W (out, in)."""
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
+        return _RowsProduct.apply(x, keep, weight, bias)
+    return _RowsProduct.forward(x, keep, weight, bias)
 
 
 @dataclass
@@ -137,8 +190,9 @@ class PoseEnsembleModule(nn.Module):
         decoder_hidden (int): Ψ's hidden width. Default 256.
         displacement (bool): Ψ predicts a displacement added to ``previous_pose`` (eq. 14).
         tau (float): Gumbel-Softmax temperature. Default 1.0.
-        pack_objects (bool): run Φ on the real objects only (padded slots cost nothing). Default
-            True; False keeps shapes static (no host synchronisation) at the price of padded rows.
+        pack_objects (bool): run Φ on the real objects only (padded slots cost nothing), and in
+            training the contact classifier too. Default True; False keeps shapes static (no host
+            synchronisation) at the price of padded rows.
         selected_in_eval (bool): in evaluation, run Φ for the selected object of each side only
             (the same pose as refining all objects, at a fraction of the cost). Default True.
         bps_table (bool): Φ reads the BPS as one table row per object, so that its first-layer
@@ -202,7 +256,9 @@ class PoseEnsembleModule(nn.Module):
         self.num_joints, self.dims, self.markers, self.fingers = num_joints, dims, markers, fingers
         self.bps_size, self.displacement, self.tau = bps_size, displacement, tau
         self.pack_objects, self.selected_in_eval, self.bps_table = pack_objects, selected_in_eval, bps_table
-        self.classifier = ContactClassifier(feature_dim, label_dim, classifier_hidden)  # φ_c2
+        self.classifier = ContactClassifier(  # φ_c2
+            feature_dim, label_dim, classifier_hidden, pack_objects=pack_objects
+        )
         self.refiner = GrabNetRefiner(  # Φ
             num_joints, dims, markers, arm_index, bps_size, fingers,
             hidden=refiner_hidden, width=refiner_width, centre=refiner_centre, recompute=refiner_recompute,

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
+from torch.utils.flop_counter import FlopCounterMode
 
 from omm_pem import ObjectMotionModule, omm_gate
 
@@ -140,6 +141,49 @@ def test_padded_slots_never_change_real_outputs():
     big = omm(pad(feats, 1e6), pad(labels, -7.0), pad(prev, float("nan")), pad(mask, False))
     assert torch.equal(big.pose[:, :3], small.pose) and torch.equal(big.alpha[:, :3], small.alpha)
     assert torch.equal(big.pose[:, 3:], torch.zeros_like(big.pose[:, 3:]))
+
+
+@settings(max_examples=25, deadline=None)
+@given(omm_inputs(), st.booleans())
+def test_packing_the_real_objects_gives_the_unpacked_outputs_and_gradients(inputs, displacement):
+    """In training φ_c1 and φ_p run on the real objects only (``pack_objects``); nothing else moves."""
+    args, K, seed = inputs
+    packed, plain = make_omm(K, displacement, seed).train(), make_omm(K, displacement, seed).train()
+    plain.pack_objects = False
+    weight = torch.randn(args["previous"].shape, generator=torch.Generator().manual_seed(seed))
+    results = []
+    for omm in (packed, plain):
+        features = args["features"].clone().requires_grad_(True)
+        out = omm(**{**args, "features": features})
+        loss = (out.pose * weight).sum() + out.alpha_logit.square().sum()
+        grads = torch.autograd.grad(loss, [features, *omm.parameters()], allow_unused=True)
+        results.append((out, grads))
+    (a, grads_a), (b, grads_b) = results
+    for name in ("pose", "proposal", "alpha", "alpha_logit"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-5, atol=1e-4)
+    for ga, gb in zip(grads_a, grads_b, strict=True):
+        torch.testing.assert_close(ga, gb, rtol=1e-5, atol=1e-4)
+
+
+def _matmul_flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+@pytest.mark.parametrize("pack", [True, False])
+def test_padded_slots_cost_no_products_in_training(pack):
+    """Packed, a batch with M real objects of B·N slots costs the products of M objects."""
+    torch.manual_seed(0)
+    omm = ObjectMotionModule(F_DIM, L_DIM, markers=4, dims=3, hidden=16, pack_objects=pack).train()
+    mask = torch.tensor([[True, False, False, True], [False, True, False, False]])  # M = 3 of 8
+    B, N = mask.shape
+    padded = _matmul_flops(lambda: omm(torch.randn(B, N, F_DIM), torch.randn(B, N, L_DIM),
+                                       torch.randn(B, N, 4, 3), mask))
+    real = _matmul_flops(lambda: omm(torch.randn(1, 3, F_DIM), torch.randn(1, 3, L_DIM),
+                                     torch.randn(1, 3, 4, 3), torch.ones(1, 3, dtype=torch.bool)))
+    assert real > 0
+    assert padded == (real if pack else real * 8 // 3)
 
 
 @pytest.mark.parametrize(

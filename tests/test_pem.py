@@ -178,11 +178,12 @@ def test_bad_input_names_the_argument():
 
 
 @settings(max_examples=20, deadline=None)
-@given(st.integers(1, 3), st.integers(1, 5), st.integers(1, 2), st.integers(0, 2**16))
-def test_contact_classifier_equals_the_concatenated_input(B, N, S, seed):
-    """φ_c2 adds the side as a bias of its first layer; that is the MLP on [g_j, l_j, onehot(s)]."""
+@given(st.integers(1, 3), st.integers(1, 5), st.integers(1, 2), st.integers(0, 2**16), st.booleans())
+def test_contact_classifier_equals_the_concatenated_input(B, N, S, seed, pack):
+    """φ_c2 adds the side as a bias of its first layer; that is the MLP on [g_j, l_j, onehot(s)],
+    whether training computes the real entities only (``pack_objects``) or every slot."""
     g = torch.Generator().manual_seed(seed)
-    clf = ContactClassifier(6, 4, hidden=8)
+    clf = ContactClassifier(6, 4, hidden=8, pack_objects=pack)
     features, labels = torch.randn(B, N + 1, 6, generator=g), torch.randn(B, N + 1, 4, generator=g)
     sides = torch.randint(0, 2, (B, S), generator=g)
     mask = torch.rand(B, N, generator=g) < 0.7
@@ -204,6 +205,27 @@ def test_contact_classifier_equals_the_concatenated_input(B, N, S, seed):
     ref = torch.autograd.grad(clf.net(x).squeeze(-1).mul(weight).sum(), wrt)
     for a, b in zip(grads, ref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("pack", [True, False])
+def test_contact_classifier_spends_no_products_on_padded_objects_in_training(pack):
+    """Packed, M real entities of B·(N+1) slots cost the products of M entities (and the side
+    biases, B·S rows, either way)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.manual_seed(0)
+    clf = ContactClassifier(6, 4, hidden=8, pack_objects=pack).train()
+
+    def flops(mask):
+        B, E = mask.shape[0], mask.shape[1] + 1
+        with FlopCounterMode(display=False) as counter:
+            clf(torch.randn(B, E, 6), torch.randn(B, E, 4), torch.tensor([[0, 1]] * B), mask)
+        return counter.get_total_flops()
+
+    sparse = flops(torch.tensor([[True, False, False, False], [False, False, False, False]]))  # 3 of 10
+    dense = flops(torch.ones(2, 4, dtype=torch.bool))  # 10 of 10
+    side_part = 2 * (2 * 2 * 2 * 8)  # the one-hot product, (B·S, 2) @ (2, H), forward
+    assert (sparse - side_part) * (10 if pack else 1) == (dense - side_part) * (3 if pack else 1)
 
 
 @settings(max_examples=10, deadline=None)

@@ -37,7 +37,8 @@ class ForecasterConfig:
         teacher_forcing: feed the true previous frame while training the forecasting stage (the
             decoding then runs as one batched call over all future steps).
         message: graph message passing, ``"dense"`` or ``"pyg"``.
-        pack_objects: run Φ on real objects only.
+        pack_objects: padded object slots cost no work: Φ runs on the real objects only, and in
+            training so do the OMM's φ_c1 and φ_p and the contact classifier φ_c2.
         bps_table: Φ takes its products with each window's BPS once per object
             (``PoseEnsembleModule(bps_table=True)``); False repeats them for every frame and side.
         lean_gru: in training on a CPU, the graph GRUs run with their backward pass written out,

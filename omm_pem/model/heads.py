@@ -52,7 +52,8 @@ class StageHeads(nn.Module):
         self.register_buffer("arm_index", torch.tensor(c.arm_index), persistent=False)
         if c.use_modules:
             self.omm = ObjectMotionModule(
-                c.hidden, c.num_classes, c.markers, c.dims, c.head_hidden, displacement=displacement
+                c.hidden, c.num_classes, c.markers, c.dims, c.head_hidden, displacement=displacement,
+                pack_objects=c.pack_objects,
             )
             self.pem = PoseEnsembleModule(
                 c.hidden, c.num_classes + 1, c.num_joints, c.dims, c.markers,
