@@ -26,7 +26,7 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   alone, memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
-  decoding vs stepping);
+  decoding vs stepping, the object heads on the real objects vs every slot in training);
 - the data path: synthetic generation, MMM parsing (and a plain ElementTree parse of the same file),
   windowing.
 
@@ -423,6 +423,21 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
         for pem in pems:
             pem.bps_table = model.config.bps_table
     out["bps_table_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+    packers = [m for m in model.modules() if hasattr(m, "pack_objects")]  # Φ's PEM, the OMM, φ_c2
+
+    def packed(on: bool) -> Callable[[], Any]:  # the plain path: every object slot, padded or not
+        def run():
+            for m in packers:
+                m.pack_objects = on
+            training_pass()
+        return run
+
+    try:  # one pass of each in turn: the host's drift between two long runs would exceed the difference
+        fast, slow = _median_times_in_turn([packed(True), packed(False)], device, repeats, warmup)
+    finally:
+        for m in packers:
+            m.pack_objects = model.config.pack_objects
+    out["pack_objects_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
     return out
 
 

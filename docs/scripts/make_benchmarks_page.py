@@ -43,6 +43,9 @@ FAST_PATHS = {
     "bps_table_training_pass": "Φ's products with the BPS once per object (a table row per object and "
                                "window) against once per (frame, side, object) (forward and backward, "
                                "whole model, batch 128)",
+    "pack_objects_training_pass": "the object heads (the OMM's φ_c1 and φ_p, the contact classifier and Φ) "
+                                  "on the real objects only (`pack_objects`) against every object slot "
+                                  "(forward and backward, whole model, batch 128, timed in turn)",
 }
 
 
