@@ -94,7 +94,7 @@ class StageModules(nn.Module):
                 fingers=c.fingers, bps_size=c.bps_size, refiner_hidden=c.refiner_hidden,
                 refiner_width=c.refiner_width, refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
                 decoder=False, displacement=displacement, tau=c.tau, pack_objects=c.pack_objects,
-                refiner_recompute=c.recompute_refiner,
+                refiner_recompute=c.recompute_refiner, pose_table=c.pose_table,
             )  # fmt: skip
 
     def gate(self, features, labels, previous, mask, proposal, alpha_override=None):
@@ -173,7 +173,7 @@ class AdaptedForecaster(nn.Module):
     Args:
         backbone (nn.Module): implements :class:`~omm_pem.adapters.Backbone`.
         config (ForecasterConfig): data sizes and the modules' widths (``head_hidden``,
-            ``refiner_*``, ``bps_size``, ``tau``, ``pack_objects``); ``use_modules`` is ignored.
+            ``refiner_*``, ``bps_size``, ``tau``, ``pack_objects``, ``pose_table``); ``use_modules`` is ignored.
         modules (str): ``"none"``, ``"omm"``, ``"pem"`` or ``"omm+pem"``.
         teacher_forcing (float | None): probability of feeding the true frame per training window
             (autoregressive backbones); None: ``backbone.teacher_forcing`` (default 1.0) when

@@ -26,7 +26,8 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   alone, memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
-  decoding vs stepping, the object heads on the real objects vs every slot in training);
+  decoding vs stepping, Φ's products with each frame's pose once vs once per (side, object), the
+  object heads on the real objects vs every slot in training);
 - the data path: synthetic generation, MMM parsing (and a plain ElementTree parse of the same file),
   windowing.
 
@@ -412,33 +413,35 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     def training_pass():
         loss_fn(model(batch), batch)["total"].backward()
 
-    for pem in pems:
-        pem.bps_table = True
-    fast = _median_time(training_pass, device, repeats, warmup)
-    for pem in pems:
-        pem.bps_table = False  # the plain path: one BPS row per (row, side, object)
-    try:
-        slow = _median_time(training_pass, device, repeats, warmup)
-    finally:
-        for pem in pems:
-            pem.bps_table = model.config.bps_table
-    out["bps_table_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+    # each switch on and off, one pass of each in turn: the host's drift between two long runs would
+    # exceed the differences
+    out["bps_table_training_pass"] = _switch_in_turn(  # plain: one BPS row per (row, side, object)
+        pems, "bps_table", model.config.bps_table, training_pass, device, repeats, warmup)
+    out["pose_table_training_pass"] = _switch_in_turn(  # plain: the pose gathered per (row, side, object)
+        pems, "pose_table", model.config.pose_table, training_pass, device, repeats, warmup)
     packers = [m for m in model.modules() if hasattr(m, "pack_objects")]  # Φ's PEM, the OMM, φ_c2
+    out["pack_objects_training_pass"] = _switch_in_turn(  # plain: every object slot, padded or not
+        packers, "pack_objects", model.config.pack_objects, training_pass, device, repeats, warmup)
+    return out
 
-    def packed(on: bool) -> Callable[[], Any]:  # the plain path: every object slot, padded or not
+
+def _switch_in_turn(modules: Sequence[torch.nn.Module], name: str, setting: bool, fn: Callable[[], Any],
+                    device: torch.device, repeats: int, warmup: int) -> dict[str, float]:
+    """``fn`` with the attribute ``name`` of every module True (fast) and False (plain), timed in
+    turn (:func:`_median_times_in_turn`); the attribute is left at ``setting``."""
+    def switched(on: bool) -> Callable[[], Any]:
         def run():
-            for m in packers:
-                m.pack_objects = on
-            training_pass()
+            for m in modules:
+                setattr(m, name, on)
+            fn()
         return run
 
-    try:  # one pass of each in turn: the host's drift between two long runs would exceed the difference
-        fast, slow = _median_times_in_turn([packed(True), packed(False)], device, repeats, warmup)
+    try:
+        fast, slow = _median_times_in_turn([switched(True), switched(False)], device, repeats, warmup)
     finally:
-        for m in packers:
-            m.pack_objects = model.config.pack_objects
-    out["pack_objects_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
-    return out
+        for m in modules:
+            setattr(m, name, setting)
+    return {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
 
 
 #: Training steps (forward, backward, Adam step) per fresh process when measuring peak memory. On a

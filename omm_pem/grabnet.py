@@ -37,9 +37,33 @@ from ._checks import check_dims, check_long
 
 __all__ = ["GrabNetRefiner", "ResBlock", "MaskedBatchNorm1d"]
 
-#: One block of a layer's input columns: an (R, F) tensor, or ``(table, index)`` for the rows
-#: ``table[index]`` of a (U, F) table, whose product with the weight is then taken once per table row.
-Part = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+class CentredPose(NamedTuple):
+    r"""The object-centric pose columns of R rows, (R, J·D), from a table of U poses: row r stands
+    for ``keep ⊙ (table[index[r]] − c_r)``, joint by joint. A layer's product with it is
+
+    .. math::
+        W \big(m \odot (y_{u(r)} - c_r)\big) = (W\, (m \odot y))_{u(r)} - \Big(\sum_{j \in m} W_j\Big)\, c_r
+
+    (W_j: the D columns of joint j), taken once per table row and once per row for the (R, D)
+    centroids, instead of once per row for the J·D columns.
+
+    Attributes:
+        table (Tensor): (U, J·D), the poses with the joints outside ``keep`` zeroed.
+        index (Tensor): (R,) long in [0, U).
+        centroid (Tensor): (R, D), c_r.
+        keep (Tensor): (J,) bool, the joints Φ sees (the paper's m).
+    """
+
+    table: torch.Tensor
+    index: torch.Tensor
+    centroid: torch.Tensor
+    keep: torch.Tensor
+
+
+#: One block of a layer's input columns: an (R, F) tensor, ``(table, index)`` for the rows
+#: ``table[index]`` of a (U, F) table, whose product with the weight is then taken once per table
+#: row, or a :class:`CentredPose`.
+Part = torch.Tensor | tuple[torch.Tensor, torch.Tensor] | CentredPose
 
 
 class _FoldedBlock(NamedTuple):
@@ -203,8 +227,35 @@ def _join(parts: torch.Tensor | Sequence[Part]) -> torch.Tensor:
     """The (R, Fin) input that the column blocks stand for."""
     if isinstance(parts, torch.Tensor):
         return parts
-    blocks = [p if isinstance(p, torch.Tensor) else p[0].index_select(0, p[1]) for p in parts]
+    blocks = [_rows(p) for p in parts]
     return blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=-1)
+
+
+def _rows(part: Part) -> torch.Tensor:
+    """The (R, F) columns that one block stands for."""
+    if isinstance(part, torch.Tensor):
+        return part
+    if isinstance(part, CentredPose):
+        pose = part.table.index_select(0, part.index).unflatten(1, (part.keep.shape[0], -1))  # (R, J, D)
+        return torch.where(part.keep[:, None], pose - part.centroid[:, None], 0.0).flatten(1)
+    return part[0].index_select(0, part[1])
+
+
+def _joined_runs(parts: Sequence[Part]) -> list[Part]:
+    """``parts`` with each run of neighbouring plain tensors joined into one, the columns' order kept."""
+    runs: list[Part | list[torch.Tensor]] = []
+    for part in parts:
+        if not isinstance(part, torch.Tensor):
+            runs.append(part)
+        elif runs and isinstance(runs[-1], list):
+            runs[-1].append(part)
+        else:
+            runs.append([part])
+    return [torch.cat(r, dim=-1) if isinstance(r, list) else r for r in runs]
+
+
+def _width(part: Part) -> int:
+    return part.shape[-1] if isinstance(part, torch.Tensor) else part[0].shape[-1]
 
 
 def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Tensor:
@@ -216,7 +267,7 @@ def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Ten
     """
     if isinstance(parts, torch.Tensor):
         return layer(parts)
-    width = sum(p.shape[-1] if isinstance(p, torch.Tensor) else p[0].shape[-1] for p in parts)
+    width = sum(_width(p) for p in parts)
     if width != layer.in_features:
         raise ValueError(f"x: expected {layer.in_features} input columns in all, got {width}")
     plain = [p for p in parts if isinstance(p, torch.Tensor)]
@@ -224,13 +275,17 @@ def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Ten
         return layer(torch.cat(plain, dim=-1))
     out, weights, start = None, [], 0
     for part in parts:
-        width = part.shape[-1] if isinstance(part, torch.Tensor) else part[0].shape[-1]
+        width = _width(part)
         weights.append(layer.weight[:, start : start + width].t())
         start += width
     # the gathered table products first: the first of them is the sum's buffer (no extra (R, out))
     for part, w in zip(parts, weights, strict=True):
         if not isinstance(part, torch.Tensor):
             g = torch.mm(part[0], w).index_select(0, part[1])  # (U, out) -> (R, out)
+            if isinstance(part, CentredPose):  # minus (sum of the kept joints' columns) c_r
+                J = part.keep.shape[0]
+                w_sum = torch.where(part.keep[:, None, None], w.unflatten(0, (J, -1)), 0.0).sum(0)  # (D, out)
+                g = g.addmm_(part.centroid, w_sum, alpha=-1.0)
             out = g if out is None else out.add_(g)
     for part, w in zip(parts, weights, strict=True):
         if isinstance(part, torch.Tensor):
@@ -262,7 +317,10 @@ class GrabNetRefiner(nn.Module):
             statistics are those without it (``tests/test_grabnet.py``). Default False.
 
     Shape:
-        - context: (R, J, D), the pose y; the joints of both arms are ignored (masked with m)
+        - context: (R, J, D), the pose y; the joints of both arms are ignored (masked with m); or
+          (U, J, D) with ``context_index``
+        - context_index: (R,) long in [0, U) or None: row r uses ``context[context_index[r]]``, so
+          rows that refine one pose (every side and object of a frame) share its products
         - markers: (R, K, D), the object x_i
         - bps: (R, P), or a (U, P) table with ``bps_index``; None when ``bps_size == 0``
         - bps_index: (R,) long in [0, U) or None: row r uses ``bps[bps_index[r]]``
@@ -332,21 +390,30 @@ class GrabNetRefiner(nn.Module):
         row_weight: torch.Tensor | None = None,
         bps_index: torch.Tensor | None = None,
         bps_products: torch.Tensor | None = None,
+        context_index: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Refine the arm of ``side`` for each row; see the class docstring for shapes.
 
         ``bps_products`` (evaluation only): :meth:`bps_products` of the table ``bps``, a row per
-        table row, used in place of the BPS columns' products.
+        table row, used in place of the BPS columns' products. ``context_index``: row r refines
+        the pose ``context[context_index[r]]``; outside evaluation with folded BatchNorms the
+        products with the pose are then taken once per pose (:class:`CentredPose`).
         """
-        self._check(context, markers, bps, side, label, bps_index, bps_products)
+        self._check(context, markers, bps, side, label, bps_index, bps_products, context_index)
+        folded = self._can_fold()
+        if context_index is not None and folded:  # few rows; the folded products read whole rows
+            context, context_index = context.index_select(0, context_index), None
         centroid = self._centroid(markers)  # (R, D)
         kept = self.keep[:, None]  # (J, 1)
-        local_pose = torch.where(kept, context - centroid[:, None], 0.0)  # (R, J, D)
+        if context_index is None:
+            pose: Part = torch.where(kept, context - centroid[:, None], 0.0).flatten(1)  # (R, J·D)
+        else:
+            pose = CentredPose(torch.where(kept, context, 0.0).flatten(1), context_index, centroid, self.keep)
         local_markers = markers - centroid[:, None]  # (R, K, D)
-        parts = [local_pose.flatten(1), local_markers.flatten(1), F.one_hot(side, 2).to(context.dtype)]
+        parts = [pose, local_markers.flatten(1), F.one_hot(side, 2).to(markers.dtype)]
         if self.label_dim:
             parts.append(label)
-        if self._can_fold():
+        if folded:
             weights = self._folded_weights()
             # Without products from the caller, the BPS products once per table, kept over a
             # rollout; an inference tensor cannot be kept (no version counter), and its whole table
@@ -374,15 +441,15 @@ class GrabNetRefiner(nn.Module):
 
     def _forward(self, parts, bps, row_weight, bps_index) -> torch.Tensor:
         """X0 -> two residual blocks -> head, (R, A·D + F), BatchNorms as they are."""
-        if self.bps_norm is None or bps_index is None:
-            if self.bps_norm is not None:
-                parts.insert(0, self.bps_norm(bps, row_weight))
-            x0: list[Part] = [torch.cat(parts, dim=-1)]  # X0, (R, P + cond)
-        else:  # X0 as column blocks: a table row per object, weighted by its use in the statistics
+        x0: list[Part] = list(parts)  # X0 = [BN(BPS), pose, condition], as column blocks
+        if self.bps_norm is not None and bps_index is None:
+            x0.insert(0, self.bps_norm(bps, row_weight))
+        elif self.bps_norm is not None:  # a table row per object, weighted by its use in the statistics
             uses = bps.new_zeros(bps.shape[0]).index_add_(
                 0, bps_index, bps.new_ones(bps_index.shape) if row_weight is None else row_weight.to(bps.dtype)
             )  # (U,)
-            x0 = [(self.bps_norm(bps, uses), bps_index), torch.cat(parts, dim=-1)]
+            x0.insert(0, (self.bps_norm(bps, uses), bps_index))
+        x0 = _joined_runs(x0)  # (R, P + cond) alone where every block is plain
         h = self.block1(x0[0] if len(x0) == 1 else x0, row_weight)
         h = self.block2([*x0, h], row_weight)  # the input [X0, h] of CoarseNet's second block
         return self.head(h)  # (R, A·D + F)
@@ -398,7 +465,7 @@ class GrabNetRefiner(nn.Module):
             nonlocal passes
             again, passes = passes > 0, passes + 1
             with _statistics_frozen(norms, again):
-                return self._forward(list(parts), bps, row_weight, bps_index)  # _forward extends its list
+                return self._forward(parts, bps, row_weight, bps_index)
 
         return checkpoint(run, parts, bps, row_weight, bps_index, use_reentrant=False)
 
@@ -531,12 +598,16 @@ class GrabNetRefiner(nn.Module):
             return centroid * centroid.new_tensor([1.0, 1.0, 0.0])
         return centroid
 
-    def _check(self, context, markers, bps, side, label, bps_index=None, bps_products=None) -> None:
+    def _check(self, context, markers, bps, side, label, bps_index=None, bps_products=None,
+               context_index=None) -> None:  # fmt: skip
         check_dims("context", context, 3, "(R, J, D)", last=self.dims)
         if context.shape[1] != self.num_joints:
             raise ValueError(f"context: expected (R, {self.num_joints}, {self.dims}), got {tuple(context.shape)}")
         check_dims("markers", markers, 3, "(R, K, D)", last=self.dims)
         R = context.shape[0]
+        if context_index is not None:
+            check_long("context_index", context_index, 1, "(R,)")
+            R = context_index.shape[0]
         if markers.shape[:2] != (R, self.markers):
             raise ValueError(f"markers: expected ({R}, {self.markers}, {self.dims}), got {tuple(markers.shape)}")
         if self.bps_size:

@@ -199,6 +199,11 @@ class PoseEnsembleModule(nn.Module):
             products with the BPS are taken once per object (and once per window with
             ``bps_index``) instead of once per (row, side, object); False gathers a BPS row for
             each, the plain path it is tested against. Default True.
+        pose_table (bool): Φ reads each row's pose once for all its (side, object) pairs, so that
+            its first-layer products with the pose are taken once per row, and with the object
+            centroids once per pair, instead of with the centred pose once per pair
+            (:class:`~omm_pem.grabnet.CentredPose`); False gathers the pose for each pair, the
+            plain path it is tested against. Default True.
 
     Shape:
         - features: (B, N+1, F), objects first, human last
@@ -248,6 +253,7 @@ class PoseEnsembleModule(nn.Module):
         selected_in_eval: bool = True,
         bps_table: bool = True,
         refiner_recompute: bool = False,
+        pose_table: bool = True,
     ) -> None:
         super().__init__()
         if tau <= 0:
@@ -256,6 +262,7 @@ class PoseEnsembleModule(nn.Module):
         self.num_joints, self.dims, self.markers, self.fingers = num_joints, dims, markers, fingers
         self.bps_size, self.displacement, self.tau = bps_size, displacement, tau
         self.pack_objects, self.selected_in_eval, self.bps_table = pack_objects, selected_in_eval, bps_table
+        self.pose_table = pose_table
         self.classifier = ContactClassifier(  # φ_c2
             feature_dim, label_dim, classifier_hidden, pack_objects=pack_objects
         )
@@ -399,9 +406,10 @@ class PoseEnsembleModule(nn.Module):
         if bps is not None:
             windows = b_idx if bps_index is None else bps_index[b_idx]
             bps_rows, table_index, bps_products = self._bps_for_rows(bps, bps_products, windows, n_idx)
+        pose, pose_index = (context, b_idx) if self.pose_table else (context[b_idx], None)
         refined = self.refiner(
-            context[b_idx], objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index,
-            bps_products=bps_products,
+            pose, objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index,
+            bps_products=bps_products, context_index=pose_index,
         )
         if pack:
             out = out.index_put_((keep,), refined)  # index_copy would keep ``refined`` for backward
@@ -418,8 +426,9 @@ class PoseEnsembleModule(nn.Module):
         if bps is not None:
             windows = b_idx if bps_index is None else bps_index[b_idx]
             bps, rows, bps_products = self._bps_for_rows(bps, bps_products, windows, n_idx)
-        refined = self.refiner(context[b_idx], objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=rows,
-                               bps_products=bps_products)  # fmt: skip
+        pose, pose_index = (context, b_idx) if self.pose_table else (context[b_idx], None)
+        refined = self.refiner(pose, objects[b_idx, n_idx], bps, sides.reshape(-1), bps_index=rows,
+                               bps_products=bps_products, context_index=pose_index)  # fmt: skip
         return refined.view(B, S, -1)
 
     def _bps_for_rows(self, bps, bps_products, windows, n_idx):

@@ -39,7 +39,8 @@ def test_every_stable_key_is_reported(result):
                                          "lean_gru_training_pass",
                                          "refiner_selected_only_eval", "refiner_folded_eval_b1",
                                          "batched_teacher_forcing",
-                                         "bps_table_training_pass", "pack_objects_training_pass"}
+                                         "bps_table_training_pass", "pose_table_training_pass",
+                                         "pack_objects_training_pass"}
     assert all(v["speedup"] > 0 for v in result["fast_paths"].values())
     # --quick: one lean configuration, its memory only (the full run also times each, and measures
     # recompute_gru alone and both switches without the allocator setting)

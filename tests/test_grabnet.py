@@ -6,7 +6,7 @@ import copy
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.nn import functional as F
 
@@ -170,6 +170,67 @@ def test_refiner_bps_table_equals_the_repeated_rows():
             torch.testing.assert_close(phi(*args, table, side, bps_index=index), ref(*args, table[index], side))
     with pytest.raises(ValueError, match="bps_index: expected 12 rows like context, got 3"):
         phi(*args, table, side, bps_index=index[:3])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.sampled_from(["xyz", "horizontal", "none"]), st.booleans(), st.booleans(), st.booleans(),
+       st.integers(0, 2**16))
+def test_a_pose_table_equals_the_pose_repeated_per_row(centre, table, masked, recompute, seed):
+    """Rows that refine one pose (``context_index``) give the refined arms, the running statistics
+    and the gradients (the poses', the markers' and every weight's) of that pose repeated row by
+    row, in training (with and without a row mask, a BPS table, recomputation) and in evaluation.
+    In float64: the two sum their products in different orders, and some weight gradients are sums
+    that BatchNorm's backward pass makes cancel, whose float32 rounding would differ between them."""
+    g = torch.Generator().manual_seed(seed)
+    R, U, P = 10, 3, 8
+    index = torch.randint(0, U, (R,), generator=g)
+    f64 = dict(generator=g, dtype=torch.float64)
+    poses = torch.randn(U, 53, 3, **f64) * 30  # the scales of inputs()
+    markers = torch.randn(R, 4, 3, **f64) * 10 + 40
+    side = torch.randint(0, 2, (R,), generator=g)
+    bps = torch.rand(U if table else R, P, **f64)
+    extra = {"bps_index": index} if table else {}
+    row_weight = (torch.arange(R) % 3 > 0) if masked else None
+    phi = make_phi(centre, seed=seed % 7, recompute=recompute).double().train()
+    ref = copy.deepcopy(phi)
+    results = []
+    for model, pose_index in ((phi, index), (ref, None)):
+        context, obj = poses.clone().requires_grad_(True), markers.clone().requires_grad_(True)
+        rows = context if pose_index is not None else context[index]
+        out = model(rows, obj, bps, side, row_weight=row_weight, context_index=pose_index, **extra)
+        weight = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed), dtype=out.dtype)
+        results.append((out, torch.autograd.grad((out * weight).sum(), [context, obj, *model.parameters()])))
+    (out, grads), (want, want_grads) = results
+    torch.testing.assert_close(out, want)
+    for a, b in zip(grads, want_grads, strict=True):
+        torch.testing.assert_close(a, b)
+    for a, b in zip(phi.buffers(), ref.buffers(), strict=True):  # the statistics of the same values
+        torch.testing.assert_close(a, b)
+    phi.eval(), ref.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(phi(poses, markers, bps, side, context_index=index, **extra),
+                                   ref(poses[index], markers, bps, side, **extra))
+
+
+def test_a_pose_table_takes_the_products_with_the_pose_once_per_pose():
+    """With ``context_index`` the first-layer products read the J·D pose columns once per pose (U
+    rows) and the D centroid columns once per row, instead of the J·D columns once per row (R)."""
+    from omm_pem.bench import flop_counter  # FlopCounterMode, also counting the in-place addmm_
+
+    R, U, J, D = 12, 3, 53, 3
+    phi = make_phi().train()
+    context, markers, bps, side = inputs(R)
+    index = torch.arange(R) % U
+
+    def flops(*args, **kw):
+        with flop_counter() as counter:
+            phi(*args, **kw)
+        return counter.get_total_flops()
+
+    rows = flops(context[index], markers, bps, side)
+    table = flops(context[:U], markers, bps, side, context_index=index)
+    outputs = 2 * (16 + 16)  # fc1 and skip of both blocks read X0: hidden + width each
+    assert rows - table == 2 * (R - U) * J * D * outputs - 2 * R * D * outputs
 
 
 def test_folded_evaluation_equals_the_batchnorms_and_follows_parameter_changes():

@@ -229,6 +229,37 @@ def test_contact_classifier_spends_no_products_on_padded_objects_in_training(pac
 
 
 @settings(max_examples=10, deadline=None)
+@given(pem_inputs(), st.booleans(), st.booleans(), st.integers(0, 2**16))
+def test_the_pose_read_once_per_row_equals_the_pose_gathered_per_pair(args, pack, training, seed):
+    """Φ reading each row's pose once for all its (side, object) pairs (``pose_table``, the fast
+    path) gives the output, the refined candidates, the running statistics and the gradients (the
+    context pose's and the refiner's) of the plain path, which gathers the pose for every pair. In
+    float64: the two sum their products in different orders, and some weight gradients are sums
+    that BatchNorm's backward pass makes cancel, whose float32 rounding would differ between them."""
+    pem = make_pem(seed=1, pack_objects=pack).double().train(training)
+    ref = make_pem(seed=1, pack_objects=pack, pose_table=False).double().train(training)
+    args = {k: v.double() if v.is_floating_point() else v for k, v in args.items()}
+    B = args["object_mask"].shape[0]
+    context = torch.randn(B, J, D, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) * 30
+    results = []
+    for model in (pem, ref):
+        pose = context.clone().requires_grad_(True)
+        torch.manual_seed(2)
+        out = model(**args, context_pose=pose, selected_only=False)
+        loss = out.refined.square().sum() + out.pose.square().sum()
+        results.append((out, torch.autograd.grad(loss, [pose, *model.refiner.parameters()])))
+    (out, grads), (want, want_grads) = results
+    torch.testing.assert_close(out.refined, want.refined)
+    torch.testing.assert_close(out.pose, want.pose)
+    for a, b in zip(pem.buffers(), ref.buffers(), strict=True):
+        torch.testing.assert_close(a, b)
+    for a, b in zip(grads, want_grads, strict=True):
+        torch.testing.assert_close(a, b)
+    pem.eval(), ref.eval()
+    torch.testing.assert_close(pem(**args, context_pose=context).pose, ref(**args, context_pose=context).pose)
+
+
+@settings(max_examples=10, deadline=None)
 @given(pem_inputs(), st.booleans(), st.integers(0, 2**16))
 def test_a_shared_bps_table_equals_the_bps_repeated_per_row(args, pack, seed):
     """Rows that share windows may pass one BPS per window and ``bps_index``: with Φ reading it as a

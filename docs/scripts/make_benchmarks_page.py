@@ -42,7 +42,10 @@ FAST_PATHS = {
                                "(forecasting stage, batch 128)",
     "bps_table_training_pass": "Φ's products with the BPS once per object (a table row per object and "
                                "window) against once per (frame, side, object) (forward and backward, "
-                               "whole model, batch 128)",
+                               "whole model, batch 128, timed in turn)",
+    "pose_table_training_pass": "Φ's first-layer products with each frame's pose once for all its (side, object) "
+                                "pairs (`pose_table`) against the centred pose once per pair (forward and "
+                                "backward, whole model, batch 128, timed in turn)",
     "pack_objects_training_pass": "the object heads (the OMM's φ_c1 and φ_p, the contact classifier and Φ) "
                                   "on the real objects only (`pack_objects`) against every object slot "
                                   "(forward and backward, whole model, batch 128, timed in turn)",

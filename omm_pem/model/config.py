@@ -41,6 +41,8 @@ class ForecasterConfig:
             training so do the OMM's φ_c1 and φ_p and the contact classifier φ_c2.
         bps_table: Φ takes its products with each window's BPS once per object
             (``PoseEnsembleModule(bps_table=True)``); False repeats them for every frame and side.
+        pose_table: Φ takes its products with each frame's pose once for all of the frame's
+            (side, object) pairs (``PoseEnsembleModule(pose_table=True)``); False repeats them.
         lean_gru: in training on a CPU, the graph GRUs run with their backward pass written out,
             keeping four gate tensors per step for it instead of ``nn.GRU``'s seven
             (``GraphGRU(lean=True)``): less memory at about the same speed; the results are the
@@ -79,6 +81,7 @@ class ForecasterConfig:
     message: str = "dense"
     pack_objects: bool = True
     bps_table: bool = True
+    pose_table: bool = True
     lean_gru: bool = True
     recompute_gru: bool = False
     recompute_refiner: bool = False

@@ -62,6 +62,7 @@ class StageHeads(nn.Module):
                 refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
                 decoder_hidden=c.head_hidden, displacement=displacement, tau=c.tau,
                 pack_objects=c.pack_objects, bps_table=c.bps_table, refiner_recompute=c.recompute_refiner,
+                pose_table=c.pose_table,
             )  # fmt: skip
         else:
             self.object_head = mlp(c.hidden + c.num_classes, c.head_hidden, c.markers * c.dims)
