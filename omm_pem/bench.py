@@ -22,8 +22,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
   :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes, which get malloc's huge pages
   as ``omm-pem train`` would (:func:`omm_pem.allocator.hugepage_tunables`), and, where those
-  change anything, the same setting without them (with ``--quick``: the low-memory setting
-  alone, memory only);
+  change anything, the same setting without them; also ``recompute_gru`` alone with a threshold
+  of :data:`RECOMPUTE_GRU_MMAP_THRESHOLD_MB` (with ``--quick``: the low-memory setting alone,
+  memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping, Φ's products with each frame's pose once vs once per (side, object), the
@@ -455,6 +456,11 @@ PEAK_STEPS = 5
 #: malloc mapping every block of at least this many MB on its own (``train.malloc_mmap_threshold_mb``).
 LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
 
+#: A setting between the defaults and the low-memory one (``recompute_gru_allocator_variant``): the
+#: graph GRUs' recomputation alone, and malloc mapping every block of at least this many MB on its
+#: own. Fewer blocks are mapped than at 4 MB, so fewer pages fault in every step.
+RECOMPUTE_GRU_MMAP_THRESHOLD_MB = 8.0
+
 
 def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: int = PEAK_STEPS,
                  malloc_mmap_threshold_mb: float | None = None, malloc_hugepages: bool = True,
@@ -730,6 +736,9 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         plain_gru = {"plain_gru_variant": {"lean_gru": False}} if dev.type == "cpu" else {}
         variants = {**plain_gru, "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
                     "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
+        if has_low:
+            variants["recompute_gru_allocator_variant"] = {
+                "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
         if has_low and hugepage_tunables() is not None:
             variants["low_memory_no_hugepages_variant"] = {**low, "malloc_hugepages": False}
     for key, switches in variants.items():
@@ -761,8 +770,8 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
 
 
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
-MEMORY_VARIANTS = ("plain_gru_variant", "recompute_gru_variant", "recompute_variant", "low_memory_variant",
-                   "low_memory_no_hugepages_variant")
+MEMORY_VARIANTS = ("plain_gru_variant", "recompute_gru_variant", "recompute_variant",
+                   "recompute_gru_allocator_variant", "low_memory_variant", "low_memory_no_hugepages_variant")
 
 
 def format_report(result: dict[str, Any]) -> str:

@@ -59,8 +59,10 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     mmm, tree = b["mmm_parse_mb_per_s"], b["elementtree_parse_mb_per_s"]
     b1, compiled = b["infer_b1_ms"], b.get("infer_b1_compiled_ms")
     b1_text = f"{b1:.1f} ms" if compiled is None else f"{b1:.1f} ms eager, {compiled:.1f} ms compiled"
-    low = b.get("low_memory_variant")
-    low_text = "" if low is None else f" ({low['train_b128_peak_mb']:.0f} MB with the low-memory setting, below)"
+    low, mid = b.get("low_memory_variant"), b.get("recompute_gru_allocator_variant")
+    settings = [f"{v['train_b128_peak_mb']:.0f} MB {name}" for name, v in
+                (("with `recompute_gru` and the allocator setting", mid), ("with the low-memory setting", low)) if v]
+    low_text = "" if not settings else f" ({'; '.join(settings)}: below)"
     return [
         ("inference, batch 1, reconstruction + 20-step forecast: at most 10 ms (the faster shipped path)",
          b1_text, f"authors: {AUTHORS['infer_b1_ms']:.0f} ms", min(b1, compiled or b1) <= 10.0),
