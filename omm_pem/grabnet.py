@@ -19,7 +19,10 @@ model does, compiled or not), or the refiner keeps them for as long as the table
 stay the same. Its input is object-centric: the kept joints of ``y ∘ m`` and the object's
 markers are expressed relative to the object's centroid c_i, and c_i is added back to the
 predicted arm, so translating the pose and the object by a vector translates the refined arm by
-the same vector (``tests/test_grabnet.py``).
+the same vector (``tests/test_grabnet.py``). Every (side, object) row of a frame refines the same
+pose, so the refiner can also take the poses as a table with an index (:class:`CentredPose`):
+``W (m ⊙ (y − c_i)) = (W (m ⊙ y)) − (Σ_{j∈m} W_j) c_i``, the pose columns' products once per pose
+and only the centroid's once per row.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from torch.utils.checkpoint import checkpoint
 
 from ._checks import check_dims, check_long
 
-__all__ = ["GrabNetRefiner", "ResBlock", "MaskedBatchNorm1d"]
+__all__ = ["GrabNetRefiner", "ResBlock", "MaskedBatchNorm1d", "CentredPose"]
 
 class CentredPose(NamedTuple):
     r"""The object-centric pose columns of R rows, (R, J·D), from a table of U poses: row r stands
