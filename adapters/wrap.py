@@ -36,10 +36,8 @@ from torch import nn
 from omm_pem.data.batch import Batch
 from omm_pem.model.config import ForecasterConfig
 from omm_pem.model.forecaster import PAST_CHOICES
-from omm_pem.model.heads import HeadOutput, keep_observed
+from omm_pem.model.heads import HeadOutput, keep_observed, stage_omm, stage_pem
 from omm_pem.model.output import ForecastOutput, StageOutput
-from omm_pem.omm import ObjectMotionModule
-from omm_pem.pem import PoseEnsembleModule
 
 from .base import attach_loss, check_backbone, mean_of_runs, tile_batch
 
@@ -85,17 +83,10 @@ class StageModules(nn.Module):
         self.register_buffer("arm_index", torch.tensor(c.arm_index), persistent=False)
         self.omm = self.pem = None
         if omm:
-            self.omm = ObjectMotionModule(feature_dim, c.num_classes, c.markers, c.dims, c.head_hidden,
-                                          displacement=displacement, pack_objects=c.pack_objects)  # fmt: skip
+            self.omm = stage_omm(c, feature_dim, displacement)
             self.omm.pose_head = None  # φ_p is the backbone's own object head (eq. 3 / 11)
         if pem:
-            self.pem = PoseEnsembleModule(
-                feature_dim, c.num_classes + 1, c.num_joints, c.dims, c.markers, torch.tensor(c.arm_index),
-                fingers=c.fingers, bps_size=c.bps_size, refiner_hidden=c.refiner_hidden,
-                refiner_width=c.refiner_width, refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
-                decoder=False, displacement=displacement, tau=c.tau, pack_objects=c.pack_objects,
-                refiner_recompute=c.recompute_refiner, pose_table=c.pose_table,
-            )  # fmt: skip
+            self.pem = stage_pem(c, feature_dim, displacement, decoder=False)
 
     def gate(self, features, labels, previous, mask, proposal, alpha_override=None):
         """x̂ from the native proposal (absolute, or a displacement from ``previous``): R rows."""
@@ -173,7 +164,8 @@ class AdaptedForecaster(nn.Module):
     Args:
         backbone (nn.Module): implements :class:`~omm_pem.adapters.Backbone`.
         config (ForecasterConfig): data sizes and the modules' widths (``head_hidden``,
-            ``refiner_*``, ``bps_size``, ``tau``, ``pack_objects``, ``pose_table``); ``use_modules`` is ignored.
+            ``refiner_*``, ``bps_size``, ``tau``, and the switches of :func:`~omm_pem.model.heads.stage_pem`);
+            ``use_modules`` is ignored.
         modules (str): ``"none"``, ``"omm"``, ``"pem"`` or ``"omm+pem"``.
         teacher_forcing (float | None): probability of feeding the true frame per training window
             (autoregressive backbones); None: ``backbone.teacher_forcing`` (default 1.0) when

@@ -261,11 +261,9 @@ class PoseEnsembleModule(nn.Module):
         self.feature_dim, self.label_dim = feature_dim, label_dim
         self.num_joints, self.dims, self.markers, self.fingers = num_joints, dims, markers, fingers
         self.bps_size, self.displacement, self.tau = bps_size, displacement, tau
-        self.pack_objects, self.selected_in_eval, self.bps_table = pack_objects, selected_in_eval, bps_table
-        self.pose_table = pose_table
-        self.classifier = ContactClassifier(  # φ_c2
-            feature_dim, label_dim, classifier_hidden, pack_objects=pack_objects
-        )
+        self.selected_in_eval, self.bps_table, self.pose_table = selected_in_eval, bps_table, pose_table
+        self.classifier = ContactClassifier(feature_dim, label_dim, classifier_hidden)  # φ_c2
+        self.pack_objects = pack_objects  # also the classifier's
         self.refiner = GrabNetRefiner(  # Φ
             num_joints, dims, markers, arm_index, bps_size, fingers,
             hidden=refiner_hidden, width=refiner_width, centre=refiner_centre, recompute=refiner_recompute,
@@ -273,6 +271,16 @@ class PoseEnsembleModule(nn.Module):
         self.register_buffer("arm_index", torch.as_tensor(arm_index, dtype=torch.long), persistent=False)
         out = num_joints * dims + 2 * fingers
         self.decoder = mlp(feature_dim, decoder_hidden, out) if decoder else None  # Ψ
+
+    @property
+    def pack_objects(self) -> bool:
+        """Φ, and in training the contact classifier, run on the real objects only; setting it
+        switches both."""
+        return self.classifier.pack_objects
+
+    @pack_objects.setter
+    def pack_objects(self, on: bool) -> None:
+        self.classifier.pack_objects = on
 
     def forward(
         self,

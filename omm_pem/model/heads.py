@@ -15,7 +15,27 @@ from ..omm import ObjectMotionModule, mlp
 from ..pem import PoseEnsembleModule
 from .config import ForecasterConfig
 
-__all__ = ["StageHeads", "HeadOutput", "keep_observed"]
+__all__ = ["StageHeads", "HeadOutput", "keep_observed", "stage_omm", "stage_pem"]
+
+
+def stage_omm(c: ForecasterConfig, feature_dim: int, displacement: bool) -> ObjectMotionModule:
+    """The OMM of one stage with the config's sizes and switches (the reference model's heads and
+    the backbone adapters build theirs here)."""
+    return ObjectMotionModule(feature_dim, c.num_classes, c.markers, c.dims, c.head_hidden,
+                              displacement=displacement, pack_objects=c.pack_objects)  # fmt: skip
+
+
+def stage_pem(c: ForecasterConfig, feature_dim: int, displacement: bool, decoder: bool = True) -> PoseEnsembleModule:
+    """The PEM of one stage with the config's sizes and switches; ``decoder=False`` leaves Ψ to
+    the caller (a backbone's own human head)."""
+    return PoseEnsembleModule(
+        feature_dim, c.num_classes + 1, c.num_joints, c.dims, c.markers, torch.tensor(c.arm_index),
+        fingers=c.fingers, bps_size=c.bps_size, refiner_hidden=c.refiner_hidden,
+        refiner_width=c.refiner_width, refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
+        decoder=decoder, decoder_hidden=c.head_hidden, displacement=displacement, tau=c.tau,
+        pack_objects=c.pack_objects, bps_table=c.bps_table, pose_table=c.pose_table,
+        refiner_recompute=c.recompute_refiner,
+    )  # fmt: skip
 
 
 @dataclass
@@ -51,19 +71,8 @@ class StageHeads(nn.Module):
         self.use_modules = c.use_modules
         self.register_buffer("arm_index", torch.tensor(c.arm_index), persistent=False)
         if c.use_modules:
-            self.omm = ObjectMotionModule(
-                c.hidden, c.num_classes, c.markers, c.dims, c.head_hidden, displacement=displacement,
-                pack_objects=c.pack_objects,
-            )
-            self.pem = PoseEnsembleModule(
-                c.hidden, c.num_classes + 1, c.num_joints, c.dims, c.markers,
-                torch.tensor(c.arm_index), fingers=c.fingers, bps_size=c.bps_size,
-                refiner_hidden=c.refiner_hidden, refiner_width=c.refiner_width,
-                refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
-                decoder_hidden=c.head_hidden, displacement=displacement, tau=c.tau,
-                pack_objects=c.pack_objects, bps_table=c.bps_table, refiner_recompute=c.recompute_refiner,
-                pose_table=c.pose_table,
-            )  # fmt: skip
+            self.omm = stage_omm(c, c.hidden, displacement)
+            self.pem = stage_pem(c, c.hidden, displacement)
         else:
             self.object_head = mlp(c.hidden + c.num_classes, c.head_hidden, c.markers * c.dims)
             self.human_head = mlp(c.hidden, c.head_hidden, c.num_joints * c.dims + 2 * c.fingers)
