@@ -364,17 +364,14 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     slow = _median_time(messages_and_gradient(False), device, repeats, warmup)
     out["messages_written_backward"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
     if device.type == "cpu":  # the lean GRU runs on a CPU only; elsewhere both are nn.GRU
-        plain_gru = GraphGRU(C, H, lean=False).to(device)
-        plain_gru.load_state_dict(gru.state_dict())
         weights = torch.randn(B, T, E, H, device=device)
 
-        def gru_and_gradients(g: GraphGRU) -> Callable[[], Any]:  # as F_dec's teacher-forced training pass
-            return lambda: torch.autograd.grad((g.encode(x, mask)[0] * weights).sum(), [x, *g.parameters()])
+        def gru_and_gradients():  # as F_dec's teacher-forced training pass
+            torch.autograd.grad((gru.encode(x, mask)[0] * weights).sum(), [x, *gru.parameters()])
 
-        # one call of each in turn: the host's drift between two long runs would exceed the difference
-        fast, slow = _median_times_in_turn([gru_and_gradients(gru), gru_and_gradients(plain_gru)],
-                                           device, repeats, warmup)
-        out["lean_gru_training_pass"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        # plain: autograd through nn.GRU; in turn, as the host's drift would exceed the difference
+        out["lean_gru_training_pass"] = _switch_in_turn([gru], "lean", gru.lean, gru_and_gradients,
+                                                        device, repeats, warmup)
 
     model, batch = _model_and_batch(128, device, **config)
     model.eval()
@@ -420,7 +417,7 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
         pems, "bps_table", model.config.bps_table, training_pass, device, repeats, warmup)
     out["pose_table_training_pass"] = _switch_in_turn(  # plain: the pose gathered per (row, side, object)
         pems, "pose_table", model.config.pose_table, training_pass, device, repeats, warmup)
-    packers = [m for m in model.modules() if hasattr(m, "pack_objects")]  # Φ's PEM, the OMM, φ_c2
+    packers = [m for m in model.modules() if hasattr(m, "pack_objects")]  # the PEMs (Φ, φ_c2), the OMMs
     out["pack_objects_training_pass"] = _switch_in_turn(  # plain: every object slot, padded or not
         packers, "pack_objects", model.config.pack_objects, training_pass, device, repeats, warmup)
     return out
