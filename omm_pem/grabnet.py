@@ -197,7 +197,10 @@ class _LeakyReLUSign(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         (positive,) = ctx.saved_tensors
-        return torch.where(positive, grad, grad * ctx.slope), None  # as PyTorch's leaky_relu_backward
+        # as PyTorch's leaky_relu_backward; the select writes into the scaled copy, so the backward
+        # pass holds one (R, F) tensor beside ``grad`` rather than two
+        scaled = grad * ctx.slope
+        return torch.where(positive, grad, scaled, out=scaled), None
 
 
 def _leaky_relu_keeping_sign(x: torch.Tensor, slope: float) -> torch.Tensor:
