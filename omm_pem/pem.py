@@ -101,8 +101,12 @@ class ContactClassifier(nn.Module):
             logits = self.net[1:](entity.unsqueeze(1) + side_bias.unsqueeze(2)).squeeze(-1)  # (B, S, N+1)
             return logits.masked_fill(~real.unsqueeze(1), float("-inf"))
         # each kept entity with the side biases of its sample: (M, S, H), then a logit per side
-        hidden = side_bias.index_select(0, keep.div(E, rounding_mode="floor")).add_(entity.unsqueeze(1))
-        rows = self.net[1:](hidden).squeeze(-1)  # (M, S)
+        sample = keep.div(E, rounding_mode="floor")
+        if len(self.net) == 3 and type(self.net[1]) is nn.ReLU and torch.is_grad_enabled():
+            rows = _side_logits(entity, side_bias, sample, self.net[2].weight, self.net[2].bias)  # (M, S)
+        else:
+            hidden = side_bias.index_select(0, sample).add_(entity.unsqueeze(1))
+            rows = self.net[1:](hidden).squeeze(-1)  # (M, S)
         logits = rows.new_full((B * E, sides.shape[1]), float("-inf")).index_put_((keep,), rows)
         return logits.view(B, E, -1).transpose(1, 2).contiguous()  # (B, S, N+1)
 
@@ -133,6 +137,47 @@ class _RowsProduct(torch.autograd.Function):
         if ctx.needs_input_grad[3]:
             grad_b = grad.sum(0)
         return grad_x, None, grad_w, grad_b
+
+
+class _SideLogits(torch.autograd.Function):
+    """φ_c2's last two layers, ``w · relu(e_m + s_{b(m)}) + b``, over the (M, S, H) sums of each
+    entity's part e (M, H) and its sample's side parts s (B, S, H), keeping e and s for the backward
+    pass instead of the (M, S, H) activations that ``nn.Sequential`` keeps: the backward pass adds
+    the parts and takes the ReLU again (element-wise work, no product). The products and their
+    FLOPs are those of ``nn.Linear``."""
+
+    @staticmethod
+    def forward(entity, side_bias, sample, weight, bias):
+        act = _side_activations(entity, side_bias, sample)
+        return torch.addmm(bias, act.flatten(0, 1), weight.t()).view(act.shape[:2])  # (M, S)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        entity, side_bias, sample, weight, _ = inputs
+        ctx.save_for_backward(entity, side_bias, sample, weight)
+
+    @staticmethod
+    def backward(ctx, grad):
+        entity, side_bias, sample, weight = ctx.saved_tensors
+        act = _side_activations(entity, side_bias, sample)  # (M, S, H), recomputed
+        g = grad.reshape(-1, 1)  # (M·S, 1)
+        grad_w = g.t() @ act.flatten(0, 1) if ctx.needs_input_grad[3] else None
+        grad_b = g.sum(0) if ctx.needs_input_grad[4] else None
+        # through the ReLU as PyTorch's threshold_backward: zero where the activation is not positive
+        d = torch.mm(g, weight).view(act.shape).masked_fill_(act <= 0, 0.0)
+        grad_e = d.sum(1) if ctx.needs_input_grad[0] else None
+        grad_s = torch.zeros_like(side_bias).index_add_(0, sample, d) if ctx.needs_input_grad[1] else None
+        return grad_e, grad_s, None, grad_w, grad_b
+
+
+def _side_activations(entity: torch.Tensor, side_bias: torch.Tensor, sample: torch.Tensor) -> torch.Tensor:
+    """relu(e_m + s_{b(m)}), (M, S, H), for e (M, H), s (B, S, H) and the sample b(m) of each row (M,)."""
+    return side_bias.index_select(0, sample).add_(entity.unsqueeze(1)).relu_()
+
+
+def _side_logits(entity, side_bias, sample, weight, bias) -> torch.Tensor:
+    """(M, S) logits ``w · relu(e_m + s_{b(m)}) + b`` (see :class:`_SideLogits`)."""
+    return _SideLogits.apply(entity, side_bias, sample, weight, bias)
 
 
 def _rows_product(x: torch.Tensor, keep: torch.Tensor, weight: torch.Tensor,
@@ -402,7 +447,6 @@ class PoseEnsembleModule(nn.Module):
         b_idx = torch.arange(B, device=sides.device).view(B, 1, 1).expand(B, S, N).reshape(-1)
         n_idx = torch.arange(N, device=sides.device).view(1, 1, N).expand(B, S, N).reshape(-1)
         s_val = sides.unsqueeze(2).expand(B, S, N).reshape(-1)
-        out = context.new_zeros(B * S * N, self.refiner.out_features)
         pack = self.pack_objects and not torch.compiler.is_compiling()  # nonzero: a data-dependent size
         if pack:
             keep = rows.nonzero().squeeze(1)  # real objects only
@@ -419,7 +463,8 @@ class PoseEnsembleModule(nn.Module):
             pose, objects[b_idx, n_idx], bps_rows, s_val, row_weight=weight, bps_index=table_index,
             bps_products=bps_products, context_index=pose_index,
         )
-        if pack:
+        if pack:  # (the zeros only now: they need not be held while Φ runs)
+            out = refined.new_zeros(B * S * N, refined.shape[-1])
             out = out.index_put_((keep,), refined)  # index_copy would keep ``refined`` for backward
         else:
             out = torch.where(rows[:, None], refined, 0.0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -350,3 +352,32 @@ def test_bps_products_exist_in_evaluation_only_and_are_checked():
             pem(**{**kw, "bps": None}, bps_products=products)
     with pytest.raises(ValueError, match="bps_products: only in evaluation without gradients"):
         pem(**kw, bps_products=products)
+
+
+def test_the_packed_contact_classifier_keeps_its_parts_not_its_hidden_layer():
+    """In training, φ_c2 keeps for backward the entity part (M, H) and the side parts (B, S, H)
+    of its first layer, not the (M, S, H) activations that they sum to."""
+    torch.manual_seed(0)
+    B, N, S, H = 3, 4, 2, 8
+    clf = ContactClassifier(6, 4, hidden=H).train()
+    mask = torch.tensor([[True, True, False, False], [True, False, False, False], [True] * 4])
+    M = int(mask.sum()) + B  # the real objects and the humans
+    shapes = []
+
+    def pack(t):
+        shapes.append(tuple(t.shape))
+        return t
+
+    features = torch.randn(B, N + 1, 6, requires_grad=True)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        logits = clf(features, torch.randn(B, N + 1, 4), torch.tensor([[0, 1]] * B), mask)
+    assert (M, H) in shapes and (B, S, H) in shapes
+    assert all(math.prod(s) < M * S * H for s in shapes), shapes
+    # and the plain nn.Sequential path (packing off) does keep them, so the check can fail
+    shapes.clear()
+    clf.pack_objects = False
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        clf(features, torch.randn(B, N + 1, 4), torch.tensor([[0, 1]] * B), mask)
+    assert any(math.prod(s) >= B * S * (N + 1) * H for s in shapes)
+    logits[torch.isfinite(logits)].sum().backward()
+    assert features.grad is not None and torch.isfinite(features.grad).all()
