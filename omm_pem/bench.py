@@ -22,9 +22,10 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
   :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes, which get malloc's huge pages
   as ``omm-pem train`` would (:func:`omm_pem.allocator.hugepage_tunables`), and, where those
-  change anything, the same setting without them; also ``recompute_gru`` alone with a threshold
-  of :data:`RECOMPUTE_GRU_MMAP_THRESHOLD_MB` (with ``--quick``: the low-memory setting alone,
-  memory only);
+  change anything, the same setting without them; also the defaults with a threshold of
+  :data:`ALLOCATOR_MMAP_THRESHOLD_MB` alone, and ``recompute_gru`` alone with a threshold of
+  :data:`RECOMPUTE_GRU_MMAP_THRESHOLD_MB` (with ``--quick``: the low-memory setting alone, memory
+  only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping, Φ's products with each frame's pose once vs once per (side, object), the
@@ -453,6 +454,10 @@ PEAK_STEPS = 5
 #: malloc mapping every block of at least this many MB on its own (``train.malloc_mmap_threshold_mb``).
 LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
 
+#: The defaults' model with the allocator setting alone (``allocator_variant``): malloc mapping
+#: every block of at least this many MB on its own. It computes what the defaults compute.
+ALLOCATOR_MMAP_THRESHOLD_MB = 4.0
+
 #: A setting between the defaults and the low-memory one (``recompute_gru_allocator_variant``): the
 #: graph GRUs' recomputation alone, and malloc mapping every block of at least this many MB on its
 #: own. Fewer blocks are mapped than at 4 MB, so fewer pages fault in every step.
@@ -734,6 +739,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         variants = {**plain_gru, "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
                     "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
         if has_low:
+            variants["allocator_variant"] = {"malloc_mmap_threshold_mb": ALLOCATOR_MMAP_THRESHOLD_MB}
             variants["recompute_gru_allocator_variant"] = {
                 "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
         if has_low and hugepage_tunables() is not None:
@@ -767,7 +773,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
 
 
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
-MEMORY_VARIANTS = ("plain_gru_variant", "recompute_gru_variant", "recompute_variant",
+MEMORY_VARIANTS = ("plain_gru_variant", "recompute_gru_variant", "recompute_variant", "allocator_variant",
                    "recompute_gru_allocator_variant", "low_memory_variant", "low_memory_no_hugepages_variant")
 
 

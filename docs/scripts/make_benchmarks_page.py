@@ -60,8 +60,10 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     b1, compiled = b["infer_b1_ms"], b.get("infer_b1_compiled_ms")
     b1_text = f"{b1:.1f} ms" if compiled is None else f"{b1:.1f} ms eager, {compiled:.1f} ms compiled"
     low, mid = b.get("low_memory_variant"), b.get("recompute_gru_allocator_variant")
+    alone = b.get("allocator_variant")
     settings = [f"{v['train_b128_peak_mb']:.0f} MB {name}" for name, v in
-                (("with `recompute_gru` and the allocator setting", mid), ("with the low-memory setting", low)) if v]
+                (("with the allocator setting alone", alone), ("with `recompute_gru` and the allocator setting", mid),
+                 ("with the low-memory setting", low)) if v]
     low_text = "" if not settings else f" ({'; '.join(settings)}: below)"
     return [
         ("inference, batch 1, reconstruction + 20-step forecast: at most 10 ms (the faster shipped path)",
@@ -187,7 +189,8 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "the allocator keeps resident. The switches trade time for memory; the FLOPs counted are the "
               "useful ones (what is recomputed counts once). The allocator setting "
               "`train.malloc_mmap_threshold_mb` (glibc's malloc maps every block of at least that many MB on "
-              "its own and returns it when freed: 4 in the low-memory setting, 8 with `recompute_gru` alone) "
+              "its own and returns it when freed: 4 alone and in the low-memory setting, 8 with `recompute_gru` "
+              "alone) "
               "holds for a whole process, so the speed of a row with it is that of the steps after the first "
               "in those fresh processes (the last column, for every row). "
               "`omm-pem train` starts itself again with glibc's huge-page tunable when that setting is "
