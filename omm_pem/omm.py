@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from ._checks import check_bool_mask, check_dims, check_same
+from ._rows import rows_product
 
 __all__ = ["ObjectMotionModule", "OMMOutput", "omm_gate", "mlp"]
 
@@ -55,20 +56,30 @@ def mlp(
     return nn.Sequential(*modules)
 
 
-def _per_object(nets: list[nn.Module], x: torch.Tensor, keep: torch.Tensor | None) -> list[torch.Tensor]:
-    """Each of ``nets`` applied to each object's row of ``x``, (B, N, F) -> (B, N, F'), computed only
-    for the objects ``keep`` (flat indices into B·N; None: all of them), zeros elsewhere.
+def _per_object(nets: list[nn.Sequential], features: torch.Tensor, labels: torch.Tensor,
+                keep: torch.Tensor | None) -> list[torch.Tensor]:  # fmt: skip
+    """Each of ``nets`` applied to each object's [g_i, l_i], (B, N, F), (B, N, L) -> (B, N, F'),
+    computed only for the objects ``keep`` (flat indices into B·N; None: all of them), zeros
+    elsewhere.
 
-    The rows are gathered once for all nets, and ``index_put_`` puts the results back: its
-    backward pass keeps only ``keep``, not the results.
+    Packed, a net's first layer is W_g g + W_l l + b over the real rows, and neither the (B, N, F + L)
+    concatenation nor the gathered rows are built for the backward pass
+    (:func:`omm_pem._rows.rows_product` keeps g and l, which the caller holds anyway: the GRU
+    features and the labels). ``index_put_`` puts the results back: its backward pass keeps only
+    ``keep``, not the results.
     """
     if keep is None:
+        x = torch.cat([features, labels], dim=-1)  # (B, N, F + L)
         return [net(x) for net in nets]
-    rows = x.reshape(-1, x.shape[-1]).index_select(0, keep)  # (M, F)
+    B, N, F = features.shape
     outs = []
     for net in nets:
-        y = net(rows)  # (M, F')
-        outs.append(y.new_zeros(x.shape[0] * x.shape[1], y.shape[-1]).index_put_((keep,), y).view(*x.shape[:-1], -1))
+        first = net[0]
+        h = rows_product(features, keep, first.weight[:, :F], first.bias)  # (M, H)
+        if labels.shape[-1]:
+            h = h + rows_product(labels, keep, first.weight[:, F:])
+        y = net[1:](h)  # (M, F')
+        outs.append(y.new_zeros(B * N, y.shape[-1]).index_put_((keep,), y).view(B, N, -1))
     return outs
 
 
@@ -210,15 +221,14 @@ class ObjectMotionModule(nn.Module):
         self._check(features, labels, previous, object_mask, proposal, alpha_override)
         if hard is None:
             hard = not self.training
-        x = torch.cat([features, labels], dim=-1)  # (B, N, F + L)
         # the real objects only; nonzero has a data-dependent size, so not inside torch.compile
         pack = self.pack_objects and self.training and not torch.compiler.is_compiling()
         keep = object_mask.reshape(-1).nonzero().squeeze(1) if pack else None
         if proposal is None:  # φ_c1 and φ_p
-            alpha_logit, proposal = _per_object([self.classifier, self.pose_head], x, keep)
+            alpha_logit, proposal = _per_object([self.classifier, self.pose_head], features, labels, keep)
             proposal = proposal.unflatten(-1, (self.markers, self.dims))  # (B, N, K, D)
         else:  # φ_c1 alone
-            (alpha_logit,) = _per_object([self.classifier], x, keep)
+            (alpha_logit,) = _per_object([self.classifier], features, labels, keep)
         alpha_logit = alpha_logit.squeeze(-1)  # (B, N)
         if self.displacement:
             proposal = previous + proposal  # eq. 11

@@ -30,6 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ._checks import check_bool_mask, check_dims, check_long, check_same
+from ._rows import rows_product
 from .grabnet import GrabNetRefiner
 from .omm import mlp
 
@@ -78,8 +79,8 @@ class ContactClassifier(nn.Module):
         f = features.shape[-1]
         g, lab = features.reshape(B * E, f), labels.reshape(B * E, -1)
         if keep is not None:  # W_g g + W_l l for the real rows, (M, H); g and l are kept, not their rows
-            entity = _rows_product(g, keep, first.weight[:, :f], first.bias)
-            entity = entity + _rows_product(lab, keep, first.weight[:, f:width])
+            entity = rows_product(g, keep, first.weight[:, :f], first.bias)
+            entity = entity + rows_product(lab, keep, first.weight[:, f:width])
         elif torch.is_grad_enabled():  # W_g g + W_l l: the (rows, F+L) concatenation is never kept
             entity = torch.addmm(first.bias, g, first.weight[:, :f].t()).addmm_(lab, first.weight[:, f:width].t())
         else:  # one product is faster
@@ -109,34 +110,6 @@ class ContactClassifier(nn.Module):
             rows = self.net[1:](hidden).squeeze(-1)  # (M, S)
         logits = rows.new_full((B * E, sides.shape[1]), float("-inf")).index_put_((keep,), rows)
         return logits.view(B, E, -1).transpose(1, 2).contiguous()  # (B, S, N+1)
-
-
-class _RowsProduct(torch.autograd.Function):
-    """``x[keep] @ weight.t() (+ bias)`` whose backward pass keeps ``x`` and ``keep``, not the
-    gathered rows, and gathers them again there: where ``x`` is kept for backward anyway (the GRU
-    features that Ψ also reads), the packed product costs no memory of its own."""
-
-    @staticmethod
-    def forward(x, keep, weight, bias):
-        rows = x.index_select(0, keep)
-        return torch.mm(rows, weight.t()) if bias is None else torch.addmm(bias, rows, weight.t())
-
-    @staticmethod
-    def setup_context(ctx, inputs, output):
-        x, keep, weight, _ = inputs
-        ctx.save_for_backward(x, keep, weight)
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, keep, weight = ctx.saved_tensors
-        grad_x = grad_w = grad_b = None
-        if ctx.needs_input_grad[0]:
-            grad_x = x.new_zeros(x.shape).index_put_((keep,), grad @ weight)  # keep holds no repeats
-        if ctx.needs_input_grad[2]:
-            grad_w = grad.t() @ x.index_select(0, keep)
-        if ctx.needs_input_grad[3]:
-            grad_b = grad.sum(0)
-        return grad_x, None, grad_w, grad_b
 
 
 class _SideLogits(torch.autograd.Function):
@@ -178,14 +151,6 @@ def _side_activations(entity: torch.Tensor, side_bias: torch.Tensor, sample: tor
 def _side_logits(entity, side_bias, sample, weight, bias) -> torch.Tensor:
     """(M, S) logits ``w · relu(e_m + s_{b(m)}) + b`` (see :class:`_SideLogits`)."""
     return _SideLogits.apply(entity, side_bias, sample, weight, bias)
-
-
-def _rows_product(x: torch.Tensor, keep: torch.Tensor, weight: torch.Tensor,
-                  bias: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
-    """(M, out) = x[keep] Wᵀ (+ b) for x (R, in), keep (M,) distinct row indices, W (out, in)."""
-    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
-        return _RowsProduct.apply(x, keep, weight, bias)
-    return _RowsProduct.forward(x, keep, weight, bias)
 
 
 @dataclass

@@ -165,6 +165,42 @@ def test_packing_the_real_objects_gives_the_unpacked_outputs_and_gradients(input
         torch.testing.assert_close(ga, gb, rtol=1e-5, atol=1e-4)
 
 
+def test_the_packed_heads_keep_the_features_not_gathered_rows():
+    """Packed, φ_c1's and φ_p's first layers keep the features and labels they were given (here a
+    slice of a larger tensor, as the heads pass the object rows of the GRU features) for the
+    backward pass: neither the (B, N, F + L) concatenation nor the (M, F + L) gathered rows, which
+    the unpacked path does keep. Outputs and gradients are the unpacked ones."""
+    torch.manual_seed(0)
+    B, N, K = 3, 4, 4
+    mask = torch.tensor([[True, True, False, False], [True, False, False, False], [True] * 4])
+    M = int(mask.sum())
+    g_all = torch.randn(B, N + 1, F_DIM, requires_grad=True)  # objects, then the human
+    labels, previous = torch.randn(B, N, L_DIM), torch.randn(B, N, K, 3)
+    weights = ObjectMotionModule(F_DIM, L_DIM, markers=K, dims=3, hidden=16).state_dict()
+    results = []
+    for pack in (True, False):
+        omm = ObjectMotionModule(F_DIM, L_DIM, markers=K, dims=3, hidden=16, pack_objects=pack).train()
+        omm.load_state_dict(weights)
+        shapes: list[tuple[int, ...]] = []
+
+        def pack(t, shapes=shapes):
+            shapes.append(tuple(t.shape))
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            out = omm(g_all[:, :N], labels, previous, mask)
+        loss = out.pose.square().sum() + out.alpha_logit.sum()
+        results.append((out, torch.autograd.grad(loss, [g_all, *omm.parameters()]), shapes))
+    (a, grads_a, kept), (b, grads_b, plain_kept) = results
+    joined = {(B, N, F_DIM + L_DIM), (B * N, F_DIM + L_DIM), (M, F_DIM + L_DIM)}
+    assert not joined & set(kept), kept
+    assert joined & set(plain_kept)  # the check can fail
+    for name in ("pose", "proposal", "alpha", "alpha_logit"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-5, atol=1e-5)
+    for ga, gb in zip(grads_a, grads_b, strict=True):
+        torch.testing.assert_close(ga, gb, rtol=1e-5, atol=1e-5)
+
+
 def _matmul_flops(fn) -> int:
     with FlopCounterMode(display=False) as counter:
         fn()
