@@ -14,7 +14,8 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   products read (:class:`WeightTraffic`) and the time this machine takes to read that much memory
   (:func:`stream_rate`, measured in the same run): a lower bound on the forecast's time;
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
-  ``--quick``), and after the first, in fresh processes (CPU: peak resident set size of that
+  ``--quick``), and after the first, in fresh processes, those of every setting in turn
+  (:func:`train_memory_in_turn`; CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
   (:func:`train_memory`: what was allocated, before the allocator's kept pages), also, on a CPU,
   with ``nn.GRU`` in place of the lean graph GRUs (``lean_gru=False``), with the
@@ -494,14 +495,42 @@ def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: in
             result's ``malloc_hugepages_tunable`` is the ``GLIBC_TUNABLES`` value given to them
             (None: this process's environment, unchanged).
     """
-    env = _allocator_env(malloc_mmap_threshold_mb, malloc_hugepages)
-    first, live, _ = _train_memory_once(batch_size, device, steps, True, malloc_mmap_threshold_mb, env, **config)
-    others = [_train_memory_once(batch_size, device, steps, False, malloc_mmap_threshold_mb, env, **config)
-              for _ in range(runs - 1)]
-    step_s = [statistics.median(seconds[1:]) for _, _, seconds in others if len(seconds) > 1]
-    return {**_peak_summary([first] + [marks for marks, _, _ in others]), "train_b128_live_peak_mb": live,
+    setting = {**config, "malloc_mmap_threshold_mb": malloc_mmap_threshold_mb, "malloc_hugepages": malloc_hugepages}
+    return train_memory_in_turn(batch_size, device, {"setting": setting}, runs, steps)["setting"]
+
+
+def train_memory_in_turn(batch_size: int, device: torch.device, settings: dict[str, dict[str, Any]],
+                         runs: int = 5, steps: int = PEAK_STEPS) -> dict[str, dict[str, Any]]:
+    """:func:`train_memory` for several settings, their fresh processes in turn: round after round,
+    one process of each setting, so that a host whose speed drifts over the minutes this takes
+    slows every setting alike and their ``train_b128_fresh_process_samples_per_s`` compare.
+
+    Args:
+        settings (dict): name -> :func:`train_memory`'s keyword arguments (the model's switches,
+            ``malloc_mmap_threshold_mb``, ``malloc_hugepages``).
+
+    Returns:
+        dict: name -> :func:`train_memory`'s result for that setting.
+    """
+    plans = {}
+    for name, setting in settings.items():
+        setting = dict(setting)
+        threshold = setting.pop("malloc_mmap_threshold_mb", None)
+        env = _allocator_env(threshold, setting.pop("malloc_hugepages", True))
+        plans[name] = (threshold, env, setting)
+    measured: dict[str, list] = {name: [] for name in settings}
+    for round_ in range(runs):
+        for name, (threshold, env, setting) in plans.items():
+            measured[name].append(_train_memory_once(batch_size, device, steps, round_ == 0, threshold, env, **setting))
+    results = {}
+    for name, (_, env, _) in plans.items():
+        (marks, live, _), others = measured[name][0], measured[name][1:]
+        step_s = [statistics.median(seconds[1:]) for _, _, seconds in others if len(seconds) > 1]
+        results[name] = {
+            **_peak_summary([marks] + [m for m, _, _ in others]), "train_b128_live_peak_mb": live,
             "train_b128_fresh_process_samples_per_s": batch_size / statistics.median(step_s) if step_s else None,
             "malloc_hugepages_tunable": None if env is None else env["GLIBC_TUNABLES"]}
+    return results
 
 
 def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool) -> dict[str, str] | None:
@@ -720,7 +749,6 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     runs = 1 if quick else 5
     steps = 3 if quick else PEAK_STEPS
     result["train_b128_peak_steps"] = steps
-    result.update(train_memory(128, dev, runs=runs, steps=steps, **model))
     # The memory-for-time switches: the graph GRUs' gates, then also the refiner's activations,
     # recomputed in the backward pass; and on a CPU with glibc the low-memory setting, both switches
     # with malloc mapping large blocks on their own (train.malloc_mmap_threshold_mb), a setting of
@@ -744,9 +772,14 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                 "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
         if has_low and hugepage_tunables() is not None:
             variants["low_memory_no_hugepages_variant"] = {**low, "malloc_hugepages": False}
+    # the defaults' fresh processes and every variant's in turn, so that their speeds compare
+    memory = train_memory_in_turn(128, dev, {"defaults": model, **{k: {**model, **v} for k, v in variants.items()}},
+                                  runs=runs, steps=steps)
+    result.update(memory["defaults"])
     for key, switches in variants.items():
-        other = {**model, **switches}
-        result[key] = {**switches, **train_memory(128, dev, runs=runs, steps=steps, **other)}
+        other = {**model, **{k: v for k, v in switches.items() if k not in ("malloc_mmap_threshold_mb",
+                                                                            "malloc_hugepages")}}
+        result[key] = {**switches, **memory[key]}
         if quick:
             continue
         if "malloc_mmap_threshold_mb" in switches:  # the same useful FLOPs as the defaults

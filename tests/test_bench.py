@@ -84,6 +84,31 @@ def test_fresh_processes_apply_the_allocator_setting_and_are_timed():
         bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, malloc_mmap_threshold_mb=64, **TINY)
 
 
+def test_the_settings_fresh_processes_run_in_turn(monkeypatch):
+    """One process of each setting per round, the first round watched for the live peak, and each
+    setting's result gathered from its own processes only."""
+    import torch
+
+    calls = []
+
+    def once(batch_size, device, steps, watch, threshold, env, **config):
+        calls.append((config["tag"], watch, threshold))
+        size = {"a": 100.0, "b": 200.0}[config["tag"]] + len(calls)
+        return [size], (size if watch else None), [1.0, 0.5 if config["tag"] == "a" else 0.25]
+
+    monkeypatch.setattr(bench, "_train_memory_once", once)
+    out = bench.train_memory_in_turn(8, torch.device("cpu"), {"a": {"tag": "a"},
+                                                              "b": {"tag": "b", "malloc_mmap_threshold_mb": 4}},
+                                     runs=3, steps=2)  # fmt: skip
+    assert [(tag, watch) for tag, watch, _ in calls] == [("a", True), ("b", True), ("a", False), ("b", False),
+                                                         ("a", False), ("b", False)]  # fmt: skip
+    assert [threshold for tag, _, threshold in calls if tag == "b"] == [4, 4, 4]
+    assert out["a"]["train_b128_peak_mb_runs"] == [[101.0], [103.0], [105.0]]
+    assert out["b"]["train_b128_live_peak_mb"] == 202.0 and out["b"]["train_b128_peak_mb"] == 204.0
+    assert out["a"]["train_b128_fresh_process_samples_per_s"] == 16.0  # 8 samples in 0.5 s
+    assert out["b"]["train_b128_fresh_process_samples_per_s"] == 32.0
+
+
 def test_recomputed_work_counts_once_in_the_useful_flops():
     import torch
 
