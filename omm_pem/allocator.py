@@ -59,7 +59,8 @@ def map_large_blocks(threshold_mb: float) -> bool:
 
     Args:
         threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 4 keeps batch-128 training of
-            the default model with both memory switches under 1 GB on a 2-core CPU (see the FAQ).
+            the default model under 1 GB on a 2-core CPU, with or without the memory switches (see
+            the FAQ).
 
     Returns:
         bool: True when glibc took the setting; False where the C library is not glibc (nothing
