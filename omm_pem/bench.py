@@ -777,15 +777,13 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                                   runs=runs, steps=steps)
     result.update(memory["defaults"])
     for key, switches in variants.items():
-        other = {**model, **{k: v for k, v in switches.items() if k not in ("malloc_mmap_threshold_mb",
-                                                                            "malloc_hugepages")}}
         result[key] = {**switches, **memory[key]}
         if quick:
             continue
         if "malloc_mmap_threshold_mb" in switches:  # the same useful FLOPs as the defaults
             speed, flops = result[key]["train_b128_fresh_process_samples_per_s"], result["train_b128_flops_per_sample"]
         else:
-            step = train_step(128, dev, repeats, warmup, **other)
+            step = train_step(128, dev, repeats, warmup, **{**model, **switches})
             speed, flops = step["samples_per_s"], step["flops_per_sample"]
         result[key].update(train_b128_samples_per_s=speed, train_b128_flops_per_sample=flops,
                            train_b128_flop_fraction=flops * speed / rate)
