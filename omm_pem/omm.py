@@ -62,23 +62,26 @@ def _per_object(nets: list[nn.Sequential], features: torch.Tensor, labels: torch
     computed only for the objects ``keep`` (flat indices into B·N; None: all of them), zeros
     elsewhere.
 
-    Packed, a net's first layer is W_g g + W_l l + b over the real rows, and neither the (B, N, F + L)
-    concatenation nor the gathered rows are built for the backward pass
-    (:func:`omm_pem._rows.rows_product` keeps g and l, which the caller holds anyway: the GRU
-    features and the labels). ``index_put_`` puts the results back: its backward pass keeps only
-    ``keep``, not the results.
+    Packed, the nets' first layers, stacked, are W_g g + W_l l + b over the real rows (one gather
+    and one product for all nets), and neither the (B, N, F + L) concatenation nor the gathered
+    rows are built for the backward pass (:func:`omm_pem._rows.rows_product` keeps g and l, which
+    the caller holds anyway: the GRU features and the labels). ``index_put_`` puts the results
+    back: its backward pass keeps only ``keep``, not the results.
     """
     if keep is None:
         x = torch.cat([features, labels], dim=-1)  # (B, N, F + L)
         return [net(x) for net in nets]
     B, N, F = features.shape
+    # the nets' first layers stacked: one gather of the rows and one product for all of them
+    firsts = [net[0] for net in nets]
+    weight = torch.cat([first.weight for first in firsts]) if len(firsts) > 1 else firsts[0].weight
+    bias = torch.cat([first.bias for first in firsts]) if len(firsts) > 1 else firsts[0].bias
+    h = rows_product(features, keep, weight[:, :F], bias)  # (M, ΣH)
+    if labels.shape[-1]:
+        h = h + rows_product(labels, keep, weight[:, F:])
     outs = []
-    for net in nets:
-        first = net[0]
-        h = rows_product(features, keep, first.weight[:, :F], first.bias)  # (M, H)
-        if labels.shape[-1]:
-            h = h + rows_product(labels, keep, first.weight[:, F:])
-        y = net[1:](h)  # (M, F')
+    for net, part in zip(nets, h.split([first.out_features for first in firsts], dim=1), strict=True):
+        y = net[1:](part)  # (M, F')
         outs.append(y.new_zeros(B * N, y.shape[-1]).index_put_((keep,), y).view(B, N, -1))
     return outs
 
