@@ -248,15 +248,23 @@ class GraphGRU(nn.Module):
         m = self.messages(v, node_mask)  # (B, T, E, 2C)
         if h is None:
             h = self.initial_state(m[:, 0])
-        seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
         h0 = h.reshape(1, B * E, -1)
         rows = self.packed_rows(node_mask)
         if rows is not None:  # the real nodes' sequences only
-            out_r, last_r = self._sequence(seq.index_select(0, rows), h0.index_select(1, rows))
-            # index_put_ keeps only the rows for backward (index_copy would keep out_r and last_r)
-            out = out_r.new_zeros(B * E, T, self.hidden_channels).index_put_((rows,), out_r)
-            last = last_r.new_zeros(B * E, self.hidden_channels).index_put_((rows,), last_r[0]).unsqueeze(0)
-            return out.view(B, E, T, -1).transpose(1, 2), last.view(B, E, -1)
+            # (T, R) flat indices (b·T + t)·E + j into (B·T·E) of the real node b·E + j at step t:
+            # one gather takes the real rows step-major, as the GRU reads them, from m's own
+            # layout, and one scatter puts the outputs back in (B, T, E) order (no transposed copies)
+            b, j = rows.div(E, rounding_mode="floor"), rows.remainder(E)
+            at = ((b * T)[None] + torch.arange(T, device=rows.device)[:, None]) * E + j[None]
+            at = at.reshape(-1)
+            seq = m.reshape(B * T * E, -1).index_select(0, at).view(T, rows.shape[0], -1)
+            out_r, last_r = self._sequence(seq.transpose(0, 1), h0.index_select(1, rows))
+            H = self.hidden_channels
+            # index_put_ keeps only the indices for backward (index_copy would keep out_r and last_r)
+            out = out_r.new_zeros(B * T * E, H).index_put_((at,), out_r.transpose(0, 1).reshape(-1, H))
+            last = last_r.new_zeros(B * E, H).index_put_((rows,), last_r[0])
+            return out.view(B, T, E, H), last.view(B, E, H)
+        seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
         out, last = self._sequence(seq, h0)
         keep = node_mask[:, None, :, None]
         out = torch.where(keep, out.view(B, E, T, -1).transpose(1, 2), 0.0)  # (B, T, E, H)

@@ -188,6 +188,40 @@ def test_packed_encoding_keeps_only_indices_to_put_the_rows_back():
     assert out.grad_fn is not None and int(mask.sum()) * T * H not in sizes
 
 
+def test_packed_encoding_gathers_the_real_rows_once_step_major():
+    """The packed, lean training pass takes the real nodes' messages with one gather, already in
+    the step-major order the GRU reads (no transposed copy of the messages, no second copy of the
+    gathered rows), and puts the outputs back in (B, T, E, H) order: the heads' rows are a view."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._pytree import tree_flatten
+
+    torch.manual_seed(0)
+    B, T, E, C = 2, 5, 4, 5
+    mask = torch.tensor([[True, False, True, True], [False, True, False, True]])
+    R = int(mask.sum())
+    v = torch.randn(B, T, E, C, requires_grad=True)
+    gru = GraphGRU(C, 7)
+    made = []
+
+    class Fresh(TorchDispatchMode):  # the element counts of the tensors each operator allocates
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            given = {t.untyped_storage().data_ptr() for t in tree_flatten((args, kwargs))[0]
+                     if isinstance(t, torch.Tensor)}
+            out = func(*args, **(kwargs or {}))
+            made.extend(t.numel() for t in tree_flatten(out)[0]
+                        if isinstance(t, torch.Tensor) and t.untyped_storage().data_ptr() not in given)
+            return out
+
+    with Fresh():
+        gru.messages(v, mask)
+    messages, made = made, []
+    with Fresh():
+        out, _ = gru.encode(v, mask)
+    assert made.count(R * T * 2 * C) == 1  # the gather
+    assert made.count(B * T * E * 2 * C) == messages.count(B * T * E * 2 * C)  # no transposed copy
+    assert out.shape == (B, T, E, 7) and out.is_contiguous()
+
+
 @given(graphs())
 def test_packed_nodes_equal_every_slot(data):
     """The fast path (GRU over the real nodes only) against the plain one (every slot), with
