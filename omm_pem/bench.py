@@ -350,28 +350,26 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
         for t in range(T):
             h = gru.step(v[:, t], mask, h)
 
+    # every fast path and its plain one take turns, one call each per round (_median_times_in_turn):
+    # the host's drift between two runs one after the other can exceed the difference
     with torch.no_grad():
-        fast = _median_time(lambda: gru.encode(v, mask), device, repeats, warmup)
-        slow = _median_time(stepping, device, repeats, warmup)
-        out["whole_window_encoding"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
-        fast = _median_time(lambda: gru.messages(v, mask), device, repeats, warmup)
-        slow = _median_time(lambda: ref.messages(v, mask), device, repeats, warmup)
-        out["dense_message_passing"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        out["whole_window_encoding"] = _pair_in_turn(lambda: gru.encode(v, mask), stepping, device, repeats, warmup)
+        out["dense_message_passing"] = _pair_in_turn(lambda: gru.messages(v, mask), lambda: ref.messages(v, mask),
+                                                     device, repeats, warmup)  # fmt: skip
     x, seed = v.clone().requires_grad_(True), torch.randn(B, T, E, 2 * C, device=device)
 
     def messages_and_gradient(written: bool) -> Callable[[], Any]:  # as F_dec's teacher-forced training pass
         return lambda: torch.autograd.grad(edge_messages(x, mask.view(B, 1, E), written_backward=written), x, seed)
 
-    fast = _median_time(messages_and_gradient(True), device, repeats, warmup)
-    slow = _median_time(messages_and_gradient(False), device, repeats, warmup)
-    out["messages_written_backward"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+    out["messages_written_backward"] = _pair_in_turn(messages_and_gradient(True), messages_and_gradient(False),
+                                                     device, repeats, warmup)  # fmt: skip
     if device.type == "cpu":  # the lean GRU runs on a CPU only; elsewhere both are nn.GRU
         weights = torch.randn(B, T, E, H, device=device)
 
         def gru_and_gradients():  # as F_dec's teacher-forced training pass
             torch.autograd.grad((gru.encode(x, mask)[0] * weights).sum(), [x, *gru.parameters()])
 
-        # plain: autograd through nn.GRU; in turn, as the host's drift would exceed the difference
+        # plain: autograd through nn.GRU
         out["lean_gru_training_pass"] = _switch_in_turn([gru], "lean", gru.lean, gru_and_gradients,
                                                         device, repeats, warmup)
 
@@ -383,29 +381,15 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     batches = _new_data(batch, 2 * (repeats + warmup))  # made outside inference mode, as a loader's are
     ones = _new_data(one_batch, 2 * (3 * repeats + warmup))
     with torch.inference_mode():
-        fast = _median_time(lambda: model(next(batches)), device, repeats, warmup)
-        pem.selected_in_eval = False  # the plain path: Φ for every (side, object) pair
-        try:
-            slow = _median_time(lambda: model(next(batches)), device, repeats, warmup)
-        finally:
-            pem.selected_in_eval = True
-        out["refiner_selected_only_eval"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        out["refiner_selected_only_eval"] = _switch_in_turn(  # plain: Φ for every (side, object) pair
+            [pem], "selected_in_eval", pem.selected_in_eval, lambda: model(next(batches)), device, repeats, warmup)
         refiners = [m for m in one.modules() if isinstance(m, GrabNetRefiner)]
-        fast = _median_time(lambda: one(next(ones)), device, 3 * repeats, warmup)
-        for m in refiners:
-            m.fold_in_eval = False  # the plain path: the BatchNorms as they are
-        try:
-            slow = _median_time(lambda: one(next(ones)), device, 3 * repeats, warmup)
-        finally:
-            for m in refiners:
-                m.fold_in_eval = True
-        out["refiner_folded_eval_b1"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        out["refiner_folded_eval_b1"] = _switch_in_turn(  # plain: the BatchNorms as they are
+            refiners, "fold_in_eval", True, lambda: one(next(ones)), device, 3 * repeats, warmup)
         past = batch.past("human"), batch.past("fingers"), batch.past("objects")
-        fast = _median_time(lambda: model.forecast(batch, *past, teacher_forcing=True, batched=True),
-                            device, repeats, warmup)
-        slow = _median_time(lambda: model.forecast(batch, *past, teacher_forcing=True, batched=False),
-                            device, repeats, warmup)
-        out["batched_teacher_forcing"] = {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
+        out["batched_teacher_forcing"] = _pair_in_turn(
+            lambda: model.forecast(batch, *past, teacher_forcing=True, batched=True),
+            lambda: model.forecast(batch, *past, teacher_forcing=True, batched=False), device, repeats, warmup)
     model.train()
     loss_fn = _loss_fn(model, device)
     pems = [heads.pem for heads in (getattr(model, "rec_heads", None), model.fc_heads) if heads is not None]
@@ -413,8 +397,6 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     def training_pass():
         loss_fn(model(batch), batch)["total"].backward()
 
-    # each switch on and off, one pass of each in turn: the host's drift between two long runs would
-    # exceed the differences
     out["bps_table_training_pass"] = _switch_in_turn(  # plain: one BPS row per (row, side, object)
         pems, "bps_table", model.config.bps_table, training_pass, device, repeats, warmup)
     out["pose_table_training_pass"] = _switch_in_turn(  # plain: the pose gathered per (row, side, object)
@@ -423,6 +405,13 @@ def fast_paths(device: torch.device, repeats: int, warmup: int, **config) -> dic
     out["pack_objects_training_pass"] = _switch_in_turn(  # plain: every object slot, padded or not
         packers, "pack_objects", model.config.pack_objects, training_pass, device, repeats, warmup)
     return out
+
+
+def _pair_in_turn(fast_fn: Callable[[], Any], plain_fn: Callable[[], Any], device: torch.device, repeats: int,
+                  warmup: int) -> dict[str, float]:
+    """A fast path's and its plain path's median seconds, timed in turn (:func:`_median_times_in_turn`)."""
+    fast, slow = _median_times_in_turn([fast_fn, plain_fn], device, repeats, warmup)
+    return {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
 
 
 def _switch_in_turn(modules: Sequence[torch.nn.Module], name: str, setting: bool, fn: Callable[[], Any],
@@ -437,11 +426,10 @@ def _switch_in_turn(modules: Sequence[torch.nn.Module], name: str, setting: bool
         return run
 
     try:
-        fast, slow = _median_times_in_turn([switched(True), switched(False)], device, repeats, warmup)
+        return _pair_in_turn(switched(True), switched(False), device, repeats, warmup)
     finally:
         for m in modules:
             setattr(m, name, setting)
-    return {"fast_s": fast, "plain_s": slow, "speedup": slow / fast}
 
 
 #: Training steps (forward, backward, Adam step) per fresh process when measuring peak memory. On a

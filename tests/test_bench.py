@@ -273,3 +273,25 @@ def test_compiled_inference_times_every_path_in_turn_on_new_data(monkeypatch):
     turn = [name for name in ("compiled", "copies", "per_step") for _ in range(block)]
     assert [name for name, _ in calls] == ["compiled", "copies", "per_step"] + turn * 2
     assert len({ptr for _, ptr in calls[3:]}) == len(calls) - 3  # new data each time
+
+
+def test_every_fast_path_is_timed_in_turn_with_its_plain_path(monkeypatch):
+    """Each fast path and the plain path it replaces take turns in one measurement: with a stand-in
+    for the turn-taking timer that gives the first function 1 s and the second 3 s (each called
+    once, so both paths still run), every speed-up reads 3; a pair timed apart would not pass here."""
+    import torch
+
+    def apart(*args, **kwargs):
+        raise AssertionError("a fast path timed apart from its plain path")
+
+    def in_turn(fns, device, repeats, warmup):
+        assert len(fns) == 2
+        for fn in fns:
+            fn()
+        return [1.0, 3.0]
+
+    monkeypatch.setattr(bench, "_median_time", apart)
+    monkeypatch.setattr(bench, "_median_times_in_turn", in_turn)
+    measured = bench.fast_paths(torch.device("cpu"), repeats=1, warmup=0, **TINY)
+    assert set(measured) >= {"whole_window_encoding", "messages_written_backward", "refiner_folded_eval_b1"}
+    assert {key: v["speedup"] for key, v in measured.items()} == {key: 3.0 for key in measured}
