@@ -33,6 +33,10 @@ With ``keep="outputs"`` the forward pass is PyTorch's own GRU, so the outputs ar
 of ``nn.GRU``; with ``keep="gates"`` it runs the steps of PyTorch's CPU GRU cell in the same order
 (outputs equal to rounding). The gradients agree with autograd through ``nn.GRU`` to rounding
 (``tests/test_gru_recompute.py``).
+
+Long sequences run in consecutive blocks of steps, each block's last state the next one's h⁰, so
+that no (steps, R, 3H) tensor of a block is larger than :data:`STEP_BLOCK_BYTES`: a block's
+products are still taken over all its steps at once, and what is kept is the same.
 """
 
 from __future__ import annotations
@@ -40,25 +44,37 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["gru_sequence", "KEEP_CHOICES"]
+__all__ = ["gru_sequence", "KEEP_CHOICES", "STEP_BLOCK_BYTES"]
 
 #: What :func:`gru_sequence` keeps for the backward pass beside x, h⁰ and the outputs.
 KEEP_CHOICES = ("gates", "outputs")
 
+#: The most bytes of a block's (steps, R, 3H) gate products (16 MiB). glibc's malloc maps every
+#: block above 32 MiB on its own and returns it when freed, so a tensor that large comes in fresh
+#: pages at every call, each one faulted in and zeroed by the kernel. On the development machine
+#: the default model's all-steps input product at batch 128, (20532, 256) × (256, 768) into 60 MB,
+#: ran at 109 GFLOP/s so, against 150 into a reused output. Blocks of 16 MiB or less come from
+#: the heap again.
+STEP_BLOCK_BYTES = 16 * 2**20
+
 
 def gru_sequence(
-    gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, keep: str = "outputs"
+    gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, keep: str = "outputs", steps_per_call: int | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``gru(x, h0)`` for a one-layer, unidirectional, batch-first ``nn.GRU`` with biases, with the
     backward pass written out.
 
     Args:
         gru (nn.GRU): the weights; ``num_layers=1``, ``batch_first=True``, ``bias=True``.
-        x (Tensor): (R, T, I) input sequences.
+        x (Tensor): (R, T, I) input sequences; a step-major layout (``x.transpose(0, 1)``
+            contiguous) is read without a copy.
         h0 (Tensor): (1, R, H) initial states.
         keep (str): ``"outputs"`` (default) keeps only ``x``, ``h0`` and the outputs for the
             backward pass and recomputes the gates there; ``"gates"`` also keeps four (R, T, H)
             gate tensors and recomputes nothing.
+        steps_per_call (int | None): steps per block (the last one takes the rest); None: the
+            fewest blocks that keep a block's (steps, R, 3H) products within
+            :data:`STEP_BLOCK_BYTES` (at least one step each), their lengths differing by one at most.
 
     Returns:
         tuple[Tensor, Tensor]: outputs (R, T, H) and the last state (1, R, H), as ``gru(x, h0)``.
@@ -75,10 +91,28 @@ def gru_sequence(
         raise ValueError("x: expected at least one step, got T = 0")
     if h0.shape != (1, x.shape[0], gru.hidden_size):
         raise ValueError(f"h0: expected (1, {x.shape[0]}, {gru.hidden_size}), got {tuple(h0.shape)}")
+    if steps_per_call is not None and (isinstance(steps_per_call, bool) or not isinstance(steps_per_call, int)
+                                       or steps_per_call < 1):
+        raise ValueError(f"steps_per_call: expected a positive integer or None, got {steps_per_call!r}")
     weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
     function = _GatesKeptGRU if keep == "gates" else _RecomputedGRU
-    out = function.apply(x, h0, *weights)
-    return out, out[:, -1].unsqueeze(0)
+    R, T = x.shape[:2]
+    if steps_per_call is None:  # the fewest blocks within the budget, their lengths differing by one at most
+        most = max(1, STEP_BLOCK_BYTES // (R * 3 * gru.hidden_size * x.element_size()))
+        count = -(-T // most)
+        lengths = [T // count + 1] * (T % count) + [T // count] * (count - T % count)
+    else:
+        lengths = [steps_per_call] * (T // steps_per_call) + [T % steps_per_call] * (T % steps_per_call > 0)
+    if len(lengths) == 1:
+        out = function.apply(x, h0, *weights)
+        return out, out[:, -1].unsqueeze(0)
+    # split step-major (one backward cat of the blocks' gradients, not a zero-padded copy per block)
+    blocks, h = [], h0
+    for steps in x.transpose(0, 1).split(lengths):
+        out = function.apply(steps.transpose(0, 1), h, *weights)  # (R, steps, H), a step-major view
+        blocks.append(out.transpose(0, 1))
+        h = out[:, -1].unsqueeze(0)
+    return torch.cat(blocks).transpose(0, 1), h
 
 
 class _RecomputedGRU(torch.autograd.Function):

@@ -37,13 +37,16 @@ def _grads(fn, gru, x, h0, weight):
 
 @pytest.mark.parametrize("keep", KEEP_CHOICES)
 @settings(max_examples=25, deadline=None)
-@given(st.integers(1, 5), st.integers(1, 6), st.integers(1, 6), st.integers(1, 6), st.integers(0, 2**16))
-def test_equals_autograd_through_nn_gru(keep, R, T, I, H, seed):
-    """Same outputs (bit for bit where recomputing), same gradients to rounding, for any sizes."""
+@given(st.integers(1, 5), st.integers(1, 6), st.integers(1, 6), st.integers(1, 6), st.integers(0, 2**16),
+       st.one_of(st.none(), st.integers(1, 7)))
+def test_equals_autograd_through_nn_gru(keep, R, T, I, H, seed, steps_per_call):
+    """Same outputs (bit for bit where recomputing in one block), same gradients to rounding, for
+    any sizes and any blocks of steps."""
     gru, x, h0, weight = _case(R, T, I, H, seed)
     out_a, last_a, grads_a = _grads(lambda g, a, b: g(a, b), gru, x, h0, weight)
-    out_b, last_b, grads_b = _grads(functools.partial(gru_sequence, keep=keep), gru, x, h0, weight)
-    if keep == "outputs":
+    run = functools.partial(gru_sequence, keep=keep, steps_per_call=steps_per_call)
+    out_b, last_b, grads_b = _grads(run, gru, x, h0, weight)
+    if keep == "outputs" and (steps_per_call is None or steps_per_call >= T):
         assert torch.equal(out_a, out_b) and torch.equal(last_a, last_b)
     torch.testing.assert_close(out_b, out_a, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(last_b, last_a, rtol=1e-6, atol=1e-6)
@@ -97,6 +100,32 @@ def test_keeps_only_inputs_outputs_and_the_gates_asked_for():
     assert held(gru_sequence) == R * T * I + R * H + R * T * H
     assert held(functools.partial(gru_sequence, keep="gates")) == R * T * I + R * H + 5 * R * T * H
     assert held(lambda g, a, b: g(a, b)) > 6 * R * T * H  # nn.GRU keeps more for every step
+    # in blocks of 4 steps (4, 4, 1): the same, but for the states each block starts from
+    for keep, gates in (("outputs", 0), ("gates", 4)):
+        blocks = functools.partial(gru_sequence, keep=keep, steps_per_call=4)
+        assert held(blocks) == R * T * I + 3 * R * H + (1 + gates) * R * T * H
+
+
+def test_blocks_of_steps_keep_each_gate_product_within_the_budget(monkeypatch):
+    """By default the fewest blocks that keep their (steps, R, 3H) products within STEP_BLOCK_BYTES,
+    their lengths differing by one at most: with a budget of 3.5 steps' products, 7 steps run as 3,
+    2 and 2 (and with ``steps_per_call=3`` as 3, 3 and 1)."""
+    from omm_pem import gru_recompute
+
+    R, T, I, H = 3, 7, 4, 2
+    gru, x, h0, _ = _case(R, T, I, H, 0)
+    monkeypatch.setattr(gru_recompute, "STEP_BLOCK_BYTES", int(3.5 * R * 3 * H * 4))
+    calls = []
+    apply = gru_recompute._GatesKeptGRU.apply
+    monkeypatch.setattr(gru_recompute._GatesKeptGRU, "apply",
+                        lambda x, *rest: calls.append(x.shape[1]) or apply(x, *rest))
+    out, last = gru_sequence(gru, x, h0, keep="gates")
+    assert calls == [3, 2, 2]
+    gru_sequence(gru, x, h0, keep="gates", steps_per_call=3)
+    assert calls[3:] == [3, 3, 1]
+    ref_out, ref_last = gru(x, h0)
+    torch.testing.assert_close(out, ref_out, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(last, ref_last, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -112,6 +141,13 @@ def test_keeps_only_inputs_outputs_and_the_gates_asked_for():
 def test_bad_input_is_named(make, x_shape, h_shape, match):
     with pytest.raises(ValueError, match=match):
         gru_sequence(make(), torch.randn(x_shape), torch.randn(h_shape))
+
+
+@pytest.mark.parametrize("steps", [0, -1, 2.0, True])
+def test_bad_steps_per_call_is_named(steps):
+    with pytest.raises(ValueError, match="steps_per_call: expected a positive integer or None"):
+        gru_sequence(nn.GRU(3, 4, batch_first=True), torch.randn(2, 3, 3), torch.randn(1, 2, 4),
+                     steps_per_call=steps)
 
 
 def test_bad_keep_is_named():
