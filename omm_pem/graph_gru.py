@@ -87,7 +87,9 @@ def _edge_messages(v: torch.Tensor, node_mask: torch.Tensor):
     nodes = torch.arange(v.shape[-2], device=v.device).view(-1, 1)  # (E, 1)
     others = torch.where(nodes == arg1, top2, top1)  # (..., E, C): max over j' != j
     has_neighbour = mask & (node_mask.sum(-1, keepdim=True) >= 2).unsqueeze(-1)
-    return torch.where(has_neighbour, torch.cat([v, others - v], dim=-1), 0.0), arg1, arg2, has_neighbour
+    # zeroed in place: as where(has_neighbour, ·, 0) bit for bit, without a second (..., E, 2C) tensor
+    messages = torch.cat([v, others - v], dim=-1).masked_fill_(~has_neighbour, 0.0)
+    return messages, arg1, arg2, has_neighbour
 
 
 class _EdgeMessages(torch.autograd.Function):
@@ -122,9 +124,8 @@ class _EdgeMessages(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor, *_):  # no gradient flows through the indices and the mask
         arg1, arg2, has_neighbour = ctx.saved_tensors
         arg1, arg2 = arg1.long(), arg2.long()
-        grad = torch.where(has_neighbour, grad, 0.0)
-        C = grad.shape[-1] // 2
-        g_own, g_others = grad[..., :C], grad[..., C:]
+        C = grad.shape[-1] // 2  # each half masked on its own: no second (..., E, 2C) tensor
+        g_own, g_others = (torch.where(has_neighbour, half, 0.0) for half in (grad[..., :C], grad[..., C:]))
         at_top = g_others.gather(-2, arg1)  # what a₁ itself read from a₂
         from_top = g_others.sum(-2, keepdim=True) - at_top  # what the other nodes read from a₁
         dv = (g_own - g_others).scatter_add(-2, arg1, from_top).scatter_add(-2, arg2, at_top)
@@ -222,7 +223,8 @@ class GraphGRU(nn.Module):
         return torch.where(mask.unsqueeze(-1), out, 0.0)
 
     def initial_state(self, first_messages: torch.Tensor) -> torch.Tensor:
-        """g before the first step, (B, E, H), from the first step's messages (B, E, 2C)."""
+        """g before the first step, (..., H), from the first step's messages (..., 2C): (B, E, 2C),
+        or the real nodes' rows (R, 2C) alone."""
         if self.init is None:
             return first_messages.new_zeros(*first_messages.shape[:-1], self.hidden_channels)
         return self.init(first_messages)
@@ -232,6 +234,7 @@ class GraphGRU(nn.Module):
         v: torch.Tensor,
         node_mask: torch.Tensor,
         h: torch.Tensor | None = None,
+        outputs_from: int = 0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Run a whole window: one message-passing call for all T steps, one GRU call.
 
@@ -239,16 +242,18 @@ class GraphGRU(nn.Module):
             v (Tensor): (B, T, E, C).
             node_mask (Tensor): (B, E) bool.
             h (Tensor | None): state to continue from, (B, E, H); None uses :meth:`initial_state`.
+            outputs_from (int): return g for the steps ``outputs_from``…T−1 only (the steps a
+                caller decodes; the earlier ones are never put back into every slot). Default 0.
 
         Returns:
-            tuple[Tensor, Tensor]: g for every step (B, T, E, H) and the last state (B, E, H).
+            tuple[Tensor, Tensor]: g for the steps asked for (B, T − outputs_from, E, H) and the
+            last state (B, E, H).
         """
         self._check(v, node_mask, 4)
         B, T, E, _ = v.shape
+        if not 0 <= outputs_from < T:
+            raise ValueError(f"outputs_from: expected a step in [0, {T}), got {outputs_from!r}")
         m = self.messages(v, node_mask)  # (B, T, E, 2C)
-        if h is None:
-            h = self.initial_state(m[:, 0])
-        h0 = h.reshape(1, B * E, -1)
         rows = self.packed_rows(node_mask)
         if rows is not None:  # the real nodes' sequences only
             # (T, R) flat indices (b·T + t)·E + j into (B·T·E) of the real node b·E + j at step t:
@@ -258,16 +263,24 @@ class GraphGRU(nn.Module):
             at = ((b * T)[None] + torch.arange(T, device=rows.device)[:, None]) * E + j[None]
             at = at.reshape(-1)
             seq = m.reshape(B * T * E, -1).index_select(0, at).view(T, rows.shape[0], -1)
-            out_r, last_r = self._sequence(seq.transpose(0, 1), h0.index_select(1, rows))
-            H = self.hidden_channels
+            # the initial state of the real rows from their own first messages (a row-wise Linear)
+            h0 = self.initial_state(seq[0]) if h is None else h.reshape(B * E, -1).index_select(0, rows)
+            out_r, last_r = self._sequence(seq.transpose(0, 1), h0.unsqueeze(0))
+            H, S = self.hidden_channels, T - outputs_from
+            if outputs_from:
+                at = ((b * S)[None] + torch.arange(S, device=rows.device)[:, None]) * E + j[None]
+                at = at.reshape(-1)  # into (B·S·E), the steps asked for
             # index_put_ keeps only the indices for backward (index_copy would keep out_r and last_r)
-            out = out_r.new_zeros(B * T * E, H).index_put_((at,), out_r.transpose(0, 1).reshape(-1, H))
+            kept = out_r.transpose(0, 1)[outputs_from:].reshape(-1, H)  # (S·R, H), step-major
+            out = out_r.new_zeros(B * S * E, H).index_put_((at,), kept)
             last = last_r.new_zeros(B * E, H).index_put_((rows,), last_r[0])
-            return out.view(B, T, E, H), last.view(B, E, H)
+            return out.view(B, S, E, H), last.view(B, E, H)
+        if h is None:
+            h = self.initial_state(m[:, 0])
         seq = m.transpose(1, 2).reshape(B * E, T, -1)  # (B·E, T, 2C)
-        out, last = self._sequence(seq, h0)
+        out, last = self._sequence(seq, h.reshape(1, B * E, -1))
         keep = node_mask[:, None, :, None]
-        out = torch.where(keep, out.view(B, E, T, -1).transpose(1, 2), 0.0)  # (B, T, E, H)
+        out = torch.where(keep, out.view(B, E, T, -1).transpose(1, 2)[:, outputs_from:], 0.0)  # (B, S, E, H)
         return out, torch.where(node_mask[..., None], last.view(B, E, -1), 0.0)
 
     def _sequence(self, seq: torch.Tensor, h0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

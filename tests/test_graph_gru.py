@@ -222,6 +222,24 @@ def test_packed_encoding_gathers_the_real_rows_once_step_major():
     assert out.shape == (B, T, E, 7) and out.is_contiguous()
 
 
+@given(graphs(), st.integers(0, 3), st.booleans())
+def test_outputs_from_a_step_are_those_of_the_whole_window(data, first, pack):
+    """``outputs_from`` returns the whole window's g from that step on, the same last state, and the
+    same gradients as taking those steps from the whole window's g."""
+    v, mask = data
+    first = min(first, v.shape[1] - 1)
+    gru = GraphGRU(5, 7, pack_nodes=pack)
+    x, y = v.clone().requires_grad_(True), v.clone().requires_grad_(True)
+    (a, ha), (b, hb) = gru.encode(x, mask), gru.encode(y, mask, outputs_from=first)
+    torch.testing.assert_close(b, a[:, first:], rtol=0, atol=0)
+    torch.testing.assert_close(hb, ha, rtol=0, atol=0)
+    (a[:, first:].square().sum() + ha.sum()).backward()
+    (b.square().sum() + hb.sum()).backward()
+    torch.testing.assert_close(y.grad, x.grad, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="outputs_from"):
+        gru.encode(v, mask, outputs_from=v.shape[1])
+
+
 @given(graphs())
 def test_packed_nodes_equal_every_slot(data):
     """The fast path (GRU over the real nodes only) against the plain one (every slot), with

@@ -145,7 +145,7 @@ class BimanualForecaster(nn.Module):
         v = self.rec_encoder(batch.observed_human, batch.observed_fingers, obs_x, labels)
         g, _ = self.rec_gru.encode(v, self._node_mask(mask))  # (B, T1, N+1, H)
         del v
-        features = _rows(g)  # a copy (g is a transposed view), so g itself need not outlive the heads
+        features = _rows(g)  # a view where the GRU packs the real nodes, else a copy
         del g
         previous = torch.cat([obs_x[:, :1], obs_x[:, :-1]], dim=1)  # x̄^{t-1}, the first frame for t = -T1
         sides = batch.side[:, None]  # (B, 1): the masked side
@@ -192,11 +192,11 @@ class BimanualForecaster(nn.Module):
         if teacher_forcing and batched:
             cat = lambda a, b: None if a is None else torch.cat([a, b[:, :-1]], dim=1)  # noqa: E731
             v = self.fc_encoder(cat(human, fut_h), cat(fingers, fut_f), cat(objects, fut_x), labels)
-            g, _ = self.fc_gru.encode(v, node_mask)  # (B, T1 + T2 - 1, N+1, H)
-            # the decoded steps' rows are a copy; dropping the window's states and the node
-            # features before the heads run lowers a training step's peak by both (49 MB at batch 128)
+            # g of the decoded steps only, (B, T2, N+1, H); dropping the node features before the
+            # heads run lowers a training step's peak (16 MB at batch 128)
+            g, _ = self.fc_gru.encode(v, node_mask, outputs_from=T1 - 1)
             del v
-            features = _rows(g[:, T1 - 1 :])
+            features = _rows(g)
             del g
             prev = lambda a, b: None if a is None else torch.cat([a[:, -1:], b[:, :-1]], dim=1)  # noqa: E731
             out = self.fc_heads(
@@ -239,7 +239,8 @@ class BimanualForecaster(nn.Module):
         node_mask: torch.Tensor,
     ) -> torch.Tensor:
         """F_dec over the bimanual past (B, T1, ...): its last state (B, N+1, H), where the rollout starts."""
-        return self.fc_gru.encode(self.fc_encoder(human, fingers, objects, labels), node_mask)[1]
+        v = self.fc_encoder(human, fingers, objects, labels)
+        return self.fc_gru.encode(v, node_mask, outputs_from=v.shape[1] - 1)[1]  # the last state alone
 
     def rollout_step(
         self,
