@@ -97,10 +97,8 @@ def gru_sequence(
     weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
     function = _GatesKeptGRU if keep == "gates" else _RecomputedGRU
     R, T = x.shape[:2]
-    if steps_per_call is None:  # the fewest blocks within the budget, their lengths differing by one at most
-        most = max(1, STEP_BLOCK_BYTES // (R * 3 * gru.hidden_size * x.element_size()))
-        count = -(-T // most)
-        lengths = [T // count + 1] * (T % count) + [T // count] * (count - T % count)
+    if steps_per_call is None:
+        lengths = step_blocks(T, R * 3 * gru.hidden_size * x.element_size())
     else:
         lengths = [steps_per_call] * (T // steps_per_call) + [T % steps_per_call] * (T % steps_per_call > 0)
     if len(lengths) == 1:
@@ -113,6 +111,19 @@ def gru_sequence(
         blocks.append(out.transpose(0, 1))
         h = out[:, -1].unsqueeze(0)
     return torch.cat(blocks).transpose(0, 1), h
+
+
+def step_blocks(steps: int, bytes_per_step: int) -> list[int]:
+    """The lengths of the fewest blocks of ``steps`` consecutive steps whose tensors of
+    ``bytes_per_step`` per step stay within :data:`STEP_BLOCK_BYTES` (one step at least per
+    block), differing by one step at most.
+
+    Example:
+        >>> step_blocks(29, 2 * 2**20)
+        [8, 7, 7, 7]
+    """
+    count = -(-steps // max(1, STEP_BLOCK_BYTES // bytes_per_step))
+    return [steps // count + 1] * (steps % count) + [steps // count] * (count - steps % count)
 
 
 class _RecomputedGRU(torch.autograd.Function):

@@ -240,6 +240,30 @@ def test_outputs_from_a_step_are_those_of_the_whole_window(data, first, pack):
         gru.encode(v, mask, outputs_from=v.shape[1])
 
 
+@given(graphs(), st.integers(1, 400))
+def test_blocks_of_steps_change_neither_outputs_nor_gradients(data, budget):
+    """With a small STEP_BLOCK_BYTES the packed encoding runs the GRU in several blocks of steps:
+    the same outputs and gradients as every slot in one block."""
+    from omm_pem import gru_recompute
+
+    v, mask = data
+    gru, _ = pair()
+    plain = GraphGRU(5, 7, pack_nodes=False)
+    plain.load_state_dict(gru.state_dict())
+    x, y = v.clone().requires_grad_(True), v.clone().requires_grad_(True)
+    (b, hb) = plain.encode(y, mask)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(gru_recompute, "STEP_BLOCK_BYTES", budget)
+        (a, ha) = gru.encode(x, mask)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ha, hb, rtol=1e-5, atol=1e-6)
+    (a.square().sum() + ha.sum()).backward()
+    (b.square().sum() + hb.sum()).backward()
+    torch.testing.assert_close(x.grad, y.grad, rtol=1e-4, atol=1e-5)
+    for p, q in zip(gru.parameters(), plain.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-5)
+
+
 @given(graphs())
 def test_packed_nodes_equal_every_slot(data):
     """The fast path (GRU over the real nodes only) against the plain one (every slot), with
