@@ -433,11 +433,16 @@ def _switch_in_turn(modules: Sequence[torch.nn.Module], name: str, setting: bool
 
 
 #: Training steps (forward, backward, Adam step) per fresh process when measuring peak memory. On a
-#: CPU with glibc's allocator the peak resident set keeps rising over the first steps (by 100–200 MB
-#: from the first to the fifth on the development machine, with no more live tensors):
-#: freed activations leave holes in the heap that later steps do not fit into. One step alone
-#: would understate what training holds.
-PEAK_STEPS = 5
+#: CPU with glibc's allocator the peak resident set keeps rising over the first steps, with no more
+#: live tensors: freed activations leave holes in the heap that later steps do not fit into. On the
+#: development machine, by 100–200 MB from the first step to the fifth, by another 15–45 MB up to
+#: the thirtieth, and by under 10 MB more up to the sixtieth. One step, or five, would understate
+#: what training holds; twelve still miss the last tens of MB.
+PEAK_STEPS = 12
+
+#: Fresh processes per setting when measuring peak memory (one with ``--quick``): the peaks below
+#: are the medians over them.
+PEAK_RUNS = 3
 
 #: The benchmark's low-memory setting (``low_memory_variant``): both memory switches, and glibc's
 #: malloc mapping every block of at least this many MB on its own (``train.malloc_mmap_threshold_mb``).
@@ -445,15 +450,15 @@ LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
 
 #: The defaults' model with the allocator setting alone (``allocator_variant``): malloc mapping
 #: every block of at least this many MB on its own. It computes what the defaults compute.
-ALLOCATOR_MMAP_THRESHOLD_MB = 4.0
+ALLOCATOR_MMAP_THRESHOLD_MB = 8.0
 
 #: A setting between the defaults and the low-memory one (``recompute_gru_allocator_variant``): the
 #: graph GRUs' recomputation alone, and malloc mapping every block of at least this many MB on its
-#: own. Fewer blocks are mapped than at 4 MB, so fewer pages fault in every step.
-RECOMPUTE_GRU_MMAP_THRESHOLD_MB = 8.0
+#: own. Fewer blocks are mapped than at 8 MB, so fewer pages fault in every step.
+RECOMPUTE_GRU_MMAP_THRESHOLD_MB = 12.0
 
 
-def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: int = PEAK_STEPS,
+def train_memory(batch_size: int, device: torch.device, runs: int = PEAK_RUNS, steps: int = PEAK_STEPS,
                  malloc_mmap_threshold_mb: float | None = None, malloc_hugepages: bool = True,
                  **config) -> dict[str, Any]:
     """Peak memory of ``steps`` training steps at ``batch_size``, each of ``runs`` in a fresh process
@@ -488,7 +493,7 @@ def train_memory(batch_size: int, device: torch.device, runs: int = 5, steps: in
 
 
 def train_memory_in_turn(batch_size: int, device: torch.device, settings: dict[str, dict[str, Any]],
-                         runs: int = 5, steps: int = PEAK_STEPS) -> dict[str, dict[str, Any]]:
+                         runs: int = PEAK_RUNS, steps: int = PEAK_STEPS) -> dict[str, dict[str, Any]]:
     """:func:`train_memory` for several settings, their fresh processes in turn: round after round,
     one process of each setting, so that a host whose speed drifts over the minutes this takes
     slows every setting alike and their ``train_b128_fresh_process_samples_per_s`` compare.
@@ -734,7 +739,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                   plain_heads_train_b128_flops_per_sample=plain["flops_per_sample"],
                   plain_heads_train_b128_flop_fraction=plain["flops_per_sample"] * 128 / plain["step"] / rate,
                   plain_heads_parameters=plain["parameters"])
-    runs = 1 if quick else 5
+    runs = 1 if quick else PEAK_RUNS
     steps = 3 if quick else PEAK_STEPS
     result["train_b128_peak_steps"] = steps
     # The memory-for-time switches: the graph GRUs' gates, then also the refiner's activations,
