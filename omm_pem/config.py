@@ -105,12 +105,12 @@ class TrainConfig:
         malloc_mmap_threshold_mb (float | None): glibc only: from the start of training, malloc
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
-            for some speed. At 4, or at 8 with ``model.recompute_gru``, batch-128 training of the
+            for some speed. At 8 (0.93 times the defaults' speed on the current benchmark page,
+            docs/benchmarks.md), or at 12 with ``model.recompute_gru``, batch-128 training of the
             default model stays under 1 GB. ``omm-pem train`` then also starts itself again with
             malloc's transparent huge pages where the kernel gives them on request
             (:func:`omm_pem.allocator.exec_with_hugepages`), which takes back part of the speed
-            (1.05 to 1.45 times in the benchmark's runs so far, 1.11 on the current page,
-            docs/benchmarks.md).
+            (1.05 to 1.45 times in the benchmark's runs so far, 1.26 on the current page).
             None (default): the allocator is left alone.
     """
 

@@ -33,7 +33,7 @@ FAST_PATHS = {
                                  "teacher-forced window, batch 128)",
     "lean_gru_training_pass": "the graph GRU keeping four gate tensors per step (`lean_gru`) against "
                               "autograd through `nn.GRU` (forward and backward, F_dec's teacher-forced "
-                              "window, batch 128, timed in turn; a path for memory, not for speed)",
+                              "window, batch 128; a path for memory, not for speed)",
     "refiner_selected_only_eval": "evaluation with Φ for the selected object only against Φ for every "
                                   "(side, object) pair (whole model, batch 128)",
     "refiner_folded_eval_b1": "evaluation with Φ's BatchNorms folded into its products (fc1 and skip stacked) "
@@ -42,13 +42,13 @@ FAST_PATHS = {
                                "(forecasting stage, batch 128)",
     "bps_table_training_pass": "Φ's products with the BPS once per object (a table row per object and "
                                "window) against once per (frame, side, object) (forward and backward, "
-                               "whole model, batch 128, timed in turn)",
+                               "whole model, batch 128)",
     "pose_table_training_pass": "Φ's first-layer products with each frame's pose once for all its (side, object) "
                                 "pairs (`pose_table`) against the centred pose once per pair (forward and "
-                                "backward, whole model, batch 128, timed in turn)",
+                                "backward, whole model, batch 128)",
     "pack_objects_training_pass": "the object heads (the OMM's φ_c1 and φ_p, the contact classifier and Φ) "
                                   "on the real objects only (`pack_objects`) against every object slot "
-                                  "(forward and backward, whole model, batch 128, timed in turn)",
+                                  "(forward and backward, whole model, batch 128)",
 }
 
 
@@ -189,8 +189,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "the allocator keeps resident. The switches trade time for memory; the FLOPs counted are the "
               "useful ones (what is recomputed counts once). The allocator setting "
               "`train.malloc_mmap_threshold_mb` (glibc's malloc maps every block of at least that many MB on "
-              "its own and returns it when freed: 4 alone and in the low-memory setting, 8 with `recompute_gru` "
-              "alone) "
+              "its own and returns it when freed; each row names its value) "
               "holds for a whole process, so the speed of a row with it is that of the steps after the first "
               "in those fresh processes (the last column, for every row). The fresh processes of all the rows "
               "ran in turn, one of each row per round, so that the last column compares the rows on a host "
@@ -229,9 +228,10 @@ def render_page(b: dict, notes: str | None = None) -> str:
               *(["", _compiled_paragraph(b)] if b.get("infer_b1_compiled_ms") is not None else []),
               *(["", weight_reading(b)] if "infer_b1_weight_mb" in b else []),
               "", "## Fast paths against the plain paths they replace", "",
-              "Measured in the same run on the same inputs; each fast path is a switch and is tested for equality "
-              "with its plain path.", "", "| fast path | fast (ms) | plain (ms) | plain / fast |",
-              "|---|---|---|---|"]  # fmt: skip
+              "Measured in the same run on the same inputs, each fast path in turn with its plain path (one call "
+              "of each per round, so that a host whose speed drifts slows both alike); each fast path is a switch "
+              "and is tested for equality with its plain path.", "",
+              "| fast path | fast (ms) | plain (ms) | plain / fast |", "|---|---|---|---|"]  # fmt: skip
     for name, v in b["fast_paths"].items():
         lines.append(f"| {FAST_PATHS.get(name, name)} | {v['fast_s'] * 1e3:.1f} | {v['plain_s'] * 1e3:.1f} | "
                      f"{v['speedup']:.2f}x |")
