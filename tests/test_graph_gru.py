@@ -114,14 +114,21 @@ def test_written_gru_backward_changes_neither_outputs_nor_gradients(written, dat
     (a, ha), (b, hb) = plain.encode(x, mask), other.encode(y, mask)
     if written == "recompute":
         assert torch.equal(a, b) and torch.equal(ha, hb)
-    torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(hb, ha, rtol=1e-5, atol=1e-6)
+    _same_encodings((b, hb), (a, ha), (y, other), (x, plain), grad_rtol=1e-5, grad_atol=1e-6)
+    assert _held(other, y, mask) <= _held(plain, x, mask)  # how much less: tests/test_gru_recompute.py
+
+
+def _same_encodings(got, want, got_from, want_from, grad_rtol=1e-4, grad_atol=1e-5):
+    """Two ``encode`` results (g, last state) equal to rounding, and so are the gradients of one loss
+    on each with respect to the input v and the GraphGRU's parameters (``*_from``: (v, gru))."""
+    (a, ha), (b, hb) = got, want
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ha, hb, rtol=1e-5, atol=1e-6)
     (a.square().sum() + ha.sum()).backward()
     (b.square().sum() + hb.sum()).backward()
-    torch.testing.assert_close(y.grad, x.grad, rtol=1e-5, atol=1e-6)
-    for p, q in zip(plain.parameters(), other.parameters(), strict=True):
-        torch.testing.assert_close(q.grad, p.grad, rtol=1e-5, atol=1e-6)
-    assert _held(other, y, mask) <= _held(plain, x, mask)  # how much less: tests/test_gru_recompute.py
+    torch.testing.assert_close(got_from[0].grad, want_from[0].grad, rtol=grad_rtol, atol=grad_atol)
+    for p, q in zip(got_from[1].parameters(), want_from[1].parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad, rtol=grad_rtol, atol=grad_atol)
 
 
 def _held(gru: GraphGRU, v: torch.Tensor, mask: torch.Tensor) -> int:
@@ -254,14 +261,8 @@ def test_blocks_of_steps_change_neither_outputs_nor_gradients(data, budget):
     (b, hb) = plain.encode(y, mask)
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(gru_recompute, "STEP_BLOCK_BYTES", budget)
-        (a, ha) = gru.encode(x, mask)
-    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(ha, hb, rtol=1e-5, atol=1e-6)
-    (a.square().sum() + ha.sum()).backward()
-    (b.square().sum() + hb.sum()).backward()
-    torch.testing.assert_close(x.grad, y.grad, rtol=1e-4, atol=1e-5)
-    for p, q in zip(gru.parameters(), plain.parameters(), strict=True):
-        torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-5)
+        got = gru.encode(x, mask)
+    _same_encodings(got, (b, hb), (x, gru), (y, plain))
 
 
 @given(graphs())
