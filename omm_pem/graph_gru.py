@@ -56,6 +56,13 @@ def complete_graph_edge_index(node_mask: torch.Tensor) -> torch.Tensor:
     return torch.stack([b * E + source, b * E + target])
 
 
+def _step_major_rows(b: torch.Tensor, j: torch.Tensor, steps: int, E: int) -> torch.Tensor:
+    """(steps·R,) flat indices ``(b·steps + t)·E + j`` into (B·steps·E) rows of the nodes
+    ``b·E + j`` (R,) at every step t, step-major: step 0's R rows, then step 1's, ..."""
+    t = torch.arange(steps, device=b.device)[:, None]
+    return (((b * steps)[None] + t) * E + j[None]).reshape(-1)
+
+
 def edge_messages(v: torch.Tensor, node_mask: torch.Tensor, written_backward: bool = True) -> torch.Tensor:
     """Dense EdgeConv with identity edge function and max aggregation on complete graphs.
 
@@ -256,23 +263,17 @@ class GraphGRU(nn.Module):
         m = self.messages(v, node_mask)  # (B, T, E, 2C)
         rows = self.packed_rows(node_mask)
         if rows is not None:  # the real nodes' sequences only
-            # (T, R) flat indices (b·T + t)·E + j into (B·T·E) of the real node b·E + j at step t:
             # one gather takes the real rows step-major, as the GRU reads them, from m's own
             # layout, and one scatter puts the outputs back in (B, T, E) order (no transposed copies)
-            b, j = rows.div(E, rounding_mode="floor"), rows.remainder(E)
-            at = ((b * T)[None] + torch.arange(T, device=rows.device)[:, None]) * E + j[None]
-            at = at.reshape(-1)
-            seq = m.reshape(B * T * E, -1).index_select(0, at).view(T, rows.shape[0], -1)
+            b, j = rows.div(E, rounding_mode="floor"), rows.remainder(E)  # the real nodes b·E + j
+            seq = m.reshape(B * T * E, -1).index_select(0, _step_major_rows(b, j, T, E)).view(T, rows.shape[0], -1)
             # the initial state of the real rows from their own first messages (a row-wise Linear)
             h0 = self.initial_state(seq[0]) if h is None else h.reshape(B * E, -1).index_select(0, rows)
             out_r, last_r = self._sequence(seq.transpose(0, 1), h0.unsqueeze(0))
             H, S = self.hidden_channels, T - outputs_from
-            if outputs_from:
-                at = ((b * S)[None] + torch.arange(S, device=rows.device)[:, None]) * E + j[None]
-                at = at.reshape(-1)  # into (B·S·E), the steps asked for
             # index_put_ keeps only the indices for backward (index_copy would keep out_r and last_r)
             kept = out_r.transpose(0, 1)[outputs_from:].reshape(-1, H)  # (S·R, H), step-major
-            out = out_r.new_zeros(B * S * E, H).index_put_((at,), kept)
+            out = out_r.new_zeros(B * S * E, H).index_put_((_step_major_rows(b, j, S, E),), kept)
             last = last_r.new_zeros(B * E, H).index_put_((rows,), last_r[0])
             return out.view(B, S, E, H), last.view(B, E, H)
         if h is None:
