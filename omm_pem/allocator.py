@@ -58,9 +58,9 @@ def map_large_blocks(threshold_mb: float) -> bool:
     """Let glibc's malloc map every block of at least ``threshold_mb`` MB (2**20 bytes) on its own.
 
     Args:
-        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 4 keeps batch-128 training of
-            the default model under 1 GB on a 2-core CPU, with or without the memory switches (see
-            the FAQ).
+        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 8 keeps batch-128 training of
+            the default model under 1 GB on a 2-core CPU, and 4 with both memory switches lower
+            still (see the FAQ).
 
     Returns:
         bool: True when glibc took the setting; False where the C library is not glibc (nothing

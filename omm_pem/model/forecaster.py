@@ -145,7 +145,7 @@ class BimanualForecaster(nn.Module):
         v = self.rec_encoder(batch.observed_human, batch.observed_fingers, obs_x, labels)
         g, _ = self.rec_gru.encode(v, self._node_mask(mask))  # (B, T1, N+1, H)
         del v
-        features = _rows(g)  # a view where the GRU packs the real nodes, else a copy
+        features = _rows(g)  # a view where the GRU packs the real nodes, else a copy that g need not outlive
         del g
         previous = torch.cat([obs_x[:, :1], obs_x[:, :-1]], dim=1)  # x̄^{t-1}, the first frame for t = -T1
         sides = batch.side[:, None]  # (B, 1): the masked side
