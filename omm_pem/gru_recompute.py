@@ -98,7 +98,7 @@ def gru_sequence(
     function = _GatesKeptGRU if keep == "gates" else _RecomputedGRU
     R, T = x.shape[:2]
     if steps_per_call is None:
-        lengths = step_blocks(T, R * 3 * gru.hidden_size * x.element_size())
+        lengths = _step_blocks(T, R * 3 * gru.hidden_size * x.element_size())
     else:
         lengths = [steps_per_call] * (T // steps_per_call) + [T % steps_per_call] * (T % steps_per_call > 0)
     if len(lengths) == 1:
@@ -113,13 +113,13 @@ def gru_sequence(
     return torch.cat(blocks).transpose(0, 1), h
 
 
-def step_blocks(steps: int, bytes_per_step: int) -> list[int]:
+def _step_blocks(steps: int, bytes_per_step: int) -> list[int]:
     """The lengths of the fewest blocks of ``steps`` consecutive steps whose tensors of
     ``bytes_per_step`` per step stay within :data:`STEP_BLOCK_BYTES` (one step at least per
     block), differing by one step at most.
 
     Example:
-        >>> step_blocks(29, 2 * 2**20)
+        >>> _step_blocks(29, 2 * 2**20)
         [8, 7, 7, 7]
     """
     count = -(-steps // max(1, STEP_BLOCK_BYTES // bytes_per_step))
