@@ -1,17 +1,19 @@
 r"""Large CPU blocks mapped on their own: freed activations go back to the operating system.
 
-PyTorch's CPU tensors come from the C library's ``malloc``. glibc serves a request below its *mmap
-threshold* from its heap, where freed memory stays resident for later requests, and a request at
-or above it from a mapping of its own, returned to the system by ``free``. The threshold starts at
+PyTorch's CPU tensors come from the C library's ``malloc``. glibc serves a request from a free
+chunk of its heap where one is large enough; freed memory stays there, resident, for later
+requests. Otherwise it grows the heap, or, for a request at or above its *mmap threshold*, maps the
+block on its own, and ``free`` returns such a mapping to the system. The threshold starts at
 128 kB but rises to the size of every mapped block that is freed (up to 32 MB on 64-bit Linux), so
 after the first training step nearly every activation of a batch-128 step lives in the heap.
 There the blocks of one step leave holes that the next step's blocks do not fit, and the resident
 memory of the process ends hundreds of MB above what its tensors hold at any moment.
 
 :func:`map_large_blocks` fixes the threshold (``mallopt(M_MMAP_THRESHOLD, bytes)``, which also
-stops glibc from raising it): each block of at least ``threshold_mb`` gets its own mapping, and
-its pages leave the process when it is freed. The price is time: the kernel hands out zeroed pages
-for every new mapping. Measured with ``omm-pem bench`` (``low_memory_variant``) and in the FAQ.
+stops glibc from raising it): a block of at least ``threshold_mb`` that no free chunk of the heap
+holds gets its own mapping, and its pages leave the process when it is freed; as such blocks never
+return to the heap, few free chunks there are that large. The price is time: the kernel hands out
+zeroed pages for every new mapping. Measured with ``omm-pem bench`` (``low_memory_variant``) and in the FAQ.
 
 The setting holds for the whole process, from the call on; the memory already in the heap stays
 there. It is what ``train.malloc_mmap_threshold_mb`` applies at the start of training. With

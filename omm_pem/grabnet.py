@@ -285,17 +285,28 @@ def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Ten
         weights.append(layer.weight[:, start : start + width].t())
         start += width
     # the gathered table products first: the first of them is the sum's buffer (no extra (R, out))
+    centroids: list[tuple[torch.Tensor, torch.Tensor]] = []  # (c_r (R, D), −Σ_{j∈m} W_j (D, out))
     for part, w in zip(parts, weights, strict=True):
         if not isinstance(part, torch.Tensor):
             g = torch.mm(part[0], w).index_select(0, part[1])  # (U, out) -> (R, out)
             if isinstance(part, CentredPose):  # minus (sum of the kept joints' columns) c_r
                 J = part.keep.shape[0]
                 w_sum = torch.where(part.keep[:, None, None], w.unflatten(0, (J, -1)), 0.0).sum(0)  # (D, out)
-                g = g.addmm_(part.centroid, w_sum, alpha=-1.0)
+                centroids.append((part.centroid, w_sum.neg()))
             out = g if out is None else out.add_(g)
-    for part, w in zip(parts, weights, strict=True):
-        if isinstance(part, torch.Tensor):
-            out = torch.addmm(layer.bias, part, w) if out is None else out.addmm_(part, w)
+    products = [(p, w) for p, w in zip(parts, weights, strict=True) if isinstance(p, torch.Tensor)]
+    if centroids:
+        # the D centroid columns join the first plain block's product: a product of its own with
+        # D = 3 columns, and above all its weight gradient (D, R) x (R, out), runs far below the
+        # machine's matrix rate, while D more columns of a wider product cost little
+        if products:
+            (first, w), rest = products[0], products[1:]
+            products = [(torch.cat([first, *(c for c, _ in centroids)], dim=-1),
+                         torch.cat([w, *(v for _, v in centroids)])), *rest]
+        else:
+            products = centroids
+    for part, w in products:
+        out = torch.addmm(layer.bias, part, w) if out is None else out.addmm_(part, w)
     tables = any(not isinstance(p, torch.Tensor) for p in parts)
     return out.add_(layer.bias) if tables else out  # without tables the first addmm added it
 

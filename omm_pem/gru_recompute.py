@@ -49,12 +49,12 @@ __all__ = ["gru_sequence", "KEEP_CHOICES", "STEP_BLOCK_BYTES"]
 #: What :func:`gru_sequence` keeps for the backward pass beside x, h⁰ and the outputs.
 KEEP_CHOICES = ("gates", "outputs")
 
-#: The most bytes of a block's (steps, R, 3H) gate products (16 MiB). glibc's malloc maps every
-#: block above 32 MiB on its own and returns it when freed, so a tensor that large comes in fresh
-#: pages at every call, each one faulted in and zeroed by the kernel. On the development machine
-#: the default model's all-steps input product at batch 128, (20532, 256) × (256, 768), ran at
-#: 109 GFLOP/s into a fresh 60 MB output, against 150 into a reused one. Blocks of 16 MiB or less
-#: come from the heap again.
+#: The most bytes of a block's (steps, R, 3H) gate products (16 MiB). glibc's malloc maps a block
+#: above 32 MiB on its own wherever no free chunk of its heap holds it, and returns it when freed,
+#: so a tensor that large often comes in fresh pages, each one faulted in and zeroed by the kernel.
+#: On the development machine the default model's all-steps input product at batch 128,
+#: (20532, 256) × (256, 768), ran at 109 GFLOP/s into a fresh 60 MB output, against 150 into a
+#: reused one. Blocks of 16 MiB or less come from the heap again.
 STEP_BLOCK_BYTES = 16 * 2**20
 
 

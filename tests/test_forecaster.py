@@ -188,3 +188,29 @@ def test_an_eval_rollout_takes_the_refiners_bps_products_once(mode):
     assert calls == [(2 * cfg.num_objects, cfg.bps_size)]  # one table of every window's objects
     for name in ("human", "objects", "fingers"):
         torch.testing.assert_close(getattr(out, name), getattr(want, name), rtol=1e-5, atol=1e-4)
+
+
+def test_the_heads_features_get_one_gradient_without_zero_padded_slices():
+    """The heads read g (R, N+1, H) as the objects' rows and the human's row: its gradient is put
+    together by one cat of theirs, not by padding each with zeros to g's shape and adding the two."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    cfg = tiny()
+    batch = tiny_batch(cfg, B=4)
+    model = BimanualForecaster(cfg).train()
+    shapes, padded = [], []
+    for heads in (model.rec_heads, model.fc_heads):
+        heads.register_forward_pre_hook(lambda module, args: shapes.append(tuple(args[0].shape)))
+    loss = ForecastLoss(torch.tensor(cfg.arm_index))(model(batch), batch)["total"]
+
+    class Padding(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            if func in (torch.ops.aten.select_backward.default, torch.ops.aten.slice_backward.default):
+                padded.append(tuple(out.shape))
+            return out
+
+    with Padding():
+        loss.backward()
+    assert shapes and all(len(s) == 3 and s[1] == cfg.num_objects + 1 for s in shapes)
+    assert not set(padded) & set(shapes), (padded, shapes)

@@ -233,6 +233,46 @@ def test_a_pose_table_takes_the_products_with_the_pose_once_per_pose():
     assert rows - table == 2 * (R - U) * J * D * outputs - 2 * R * D * outputs
 
 
+def test_the_centroid_columns_join_the_plain_blocks_product():
+    """A layer over a pose table and plain columns takes the pose table's product and one product of
+    the plain columns with the D centroid columns appended: no (R, D) x (D, out) product of its own,
+    whose weight gradient, a (D, R) x (R, out) product, runs far below the matrix rate. The output
+    and every gradient are those of the layer over the joined rows (float64)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from omm_pem.grabnet import CentredPose, _linear, _rows
+
+    g = torch.Generator().manual_seed(0)
+    R, U, J, D, F = 9, 4, 5, 3, 4  # no size but D is 3
+    keep = torch.tensor([True, False, True, True, False])
+    layer = torch.nn.Linear(J * D + F, 6).double()
+    poses = torch.randn(U, J, D, generator=g, dtype=torch.float64, requires_grad=True)
+    table = torch.where(keep[:, None], poses, 0.0).flatten(1)  # as Φ builds it: the arms zeroed
+    centroid = torch.randn(R, D, generator=g, dtype=torch.float64, requires_grad=True)
+    plain = torch.randn(R, F, generator=g, dtype=torch.float64, requires_grad=True)
+    index = torch.randint(0, U, (R,), generator=g)
+    pose = CentredPose(table, index, centroid, keep)
+    products = []
+
+    class Products(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func._overloadpacket in (torch.ops.aten.mm, torch.ops.aten.addmm, torch.ops.aten.addmm_):
+                products.append([tuple(t.shape) for t in args if isinstance(t, torch.Tensor) and t.dim() == 2])
+            return func(*args, **(kwargs or {}))
+
+    leaves = [poses, centroid, plain, *layer.parameters()]
+    with Products():
+        out = _linear(layer, [pose, plain])
+        forward = list(products)
+        grads = torch.autograd.grad(out.square().sum(), leaves, retain_graph=True)
+    want = layer(torch.cat([_rows(pose), plain], dim=-1))
+    torch.testing.assert_close(out, want)
+    for a, b in zip(grads, torch.autograd.grad(want.square().sum(), leaves), strict=True):
+        torch.testing.assert_close(a, b)
+    assert len(forward) == 2  # the pose table's product and the plain columns' (centroid included)
+    assert not [p for p in products if D in {n for shape in p for n in shape}], products
+
+
 def test_folded_evaluation_equals_the_batchnorms_and_follows_parameter_changes():
     """In evaluation without gradients Φ runs with its BatchNorms folded into the products: the same
     arms as the plain path (``fold_in_eval=False``), also after the weights or the statistics change

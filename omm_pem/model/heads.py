@@ -118,7 +118,10 @@ class StageHeads(nn.Module):
         """
         c = self.config
         N = object_mask.shape[1]
-        g_obj, g_h = g[:, :N], g[:, N]
+        # split, not sliced: the backward pass joins both gradients in one cat instead of padding
+        # each with zeros to g's shape and adding them
+        g_obj, g_h = g.split([N, 1], dim=1)
+        g_h = g_h.squeeze(1)
         if not self.use_modules:
             delta = self.object_head(torch.cat([g_obj, object_labels], -1)).unflatten(-1, (c.markers, c.dims))
             proposal = previous_objects + delta if self.displacement else delta
