@@ -23,10 +23,10 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
   :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes, which get malloc's huge pages
   as ``omm-pem train`` would (:func:`omm_pem.allocator.hugepage_tunables`), and, where those
-  change anything, the same setting without them; also the defaults with a threshold of
-  :data:`ALLOCATOR_MMAP_THRESHOLD_MB` alone, and ``recompute_gru`` alone with a threshold of
-  :data:`RECOMPUTE_GRU_MMAP_THRESHOLD_MB` (with ``--quick``: the low-memory setting alone, memory
-  only);
+  change anything, the same setting without them, and the defaults with them alone; also the
+  defaults with a threshold of :data:`ALLOCATOR_MMAP_THRESHOLD_MB` alone, and ``recompute_gru``
+  alone with a threshold of :data:`RECOMPUTE_GRU_MMAP_THRESHOLD_MB` (with ``--quick``: the
+  low-memory setting alone, memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
   dense vs PyG message passing, refiner for the selected object vs all, batched teacher-forced
   decoding vs stepping, Φ's products with each frame's pose once vs once per (side, object), the
@@ -459,7 +459,7 @@ RECOMPUTE_GRU_MMAP_THRESHOLD_MB = 12.0
 
 
 def train_memory(batch_size: int, device: torch.device, runs: int = PEAK_RUNS, steps: int = PEAK_STEPS,
-                 malloc_mmap_threshold_mb: float | None = None, malloc_hugepages: bool = True,
+                 malloc_mmap_threshold_mb: float | None = None, malloc_hugepages: bool | None = None,
                  **config) -> dict[str, Any]:
     """Peak memory of ``steps`` training steps at ``batch_size``, each of ``runs`` in a fresh process
     (the peak varies by tens to hundreds of MB between processes).
@@ -482,11 +482,12 @@ def train_memory(batch_size: int, device: torch.device, runs: int = PEAK_RUNS, s
     Args:
         malloc_mmap_threshold_mb (float | None): applied in each process before the model is built
             (:func:`omm_pem.allocator.map_large_blocks`), as ``train.malloc_mmap_threshold_mb`` is.
-        malloc_hugepages (bool): with a threshold, start the processes with glibc's huge-page
-            tunable where it changes anything (:func:`omm_pem.allocator.hugepage_tunables`), as
-            ``omm-pem train`` starts itself again; False starts them with it off. Either way the
-            result's ``malloc_hugepages_tunable`` is the ``GLIBC_TUNABLES`` value given to them
-            (None: this process's environment, unchanged).
+        malloc_hugepages (bool | None): None (default): as ``omm-pem train`` starts itself again,
+            with glibc's huge-page tunable on where it changes anything
+            (:func:`omm_pem.allocator.hugepage_tunables`) when there is a threshold, and this
+            process's environment without one; True or False: the tunable on or off either way.
+            The result's ``malloc_hugepages_tunable`` is the ``GLIBC_TUNABLES`` value given to the
+            processes (None: this process's environment, unchanged).
     """
     setting = {**config, "malloc_mmap_threshold_mb": malloc_mmap_threshold_mb, "malloc_hugepages": malloc_hugepages}
     return train_memory_in_turn(batch_size, device, {"setting": setting}, runs, steps)["setting"]
@@ -509,7 +510,7 @@ def train_memory_in_turn(batch_size: int, device: torch.device, settings: dict[s
     for name, setting in settings.items():
         setting = dict(setting)
         threshold = setting.pop("malloc_mmap_threshold_mb", None)
-        env = _allocator_env(threshold, setting.pop("malloc_hugepages", True))
+        env = _allocator_env(threshold, setting.pop("malloc_hugepages", None))
         plans[name] = (threshold, env, setting)
     measured: dict[str, list] = {name: [] for name in settings}
     for round_ in range(runs):
@@ -526,12 +527,17 @@ def train_memory_in_turn(batch_size: int, device: torch.device, settings: dict[s
     return results
 
 
-def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool) -> dict[str, str] | None:
-    """The environment of a memory measurement's processes: None (this one's) without a threshold
-    or where the huge-page tunable changes nothing; else with ``glibc.malloc.hugetlb`` on or off."""
+def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool | None) -> dict[str, str] | None:
+    """The environment of a memory measurement's processes: None (this one's) where the huge-page
+    tunable changes nothing, or with ``hugepages`` None and no threshold; else with
+    ``glibc.malloc.hugetlb`` on (``hugepages`` True, or None with a threshold) or off."""
     from .allocator import hugepage_tunables
 
-    if malloc_mmap_threshold_mb is None or (value := hugepage_tunables(on=hugepages)) is None:
+    if hugepages is None:
+        if malloc_mmap_threshold_mb is None:
+            return None
+        hugepages = True
+    if (value := hugepage_tunables(on=hugepages)) is None:
         return None
     return {**os.environ, "GLIBC_TUNABLES": value}
 
@@ -765,6 +771,9 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
                 "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
         if has_low and hugepage_tunables() is not None:
             variants["low_memory_no_hugepages_variant"] = {**low, "malloc_hugepages": False}
+            # the defaults with huge pages alone: the heap's pages, faulted in again wherever
+            # glibc returned them to the system between steps, come 2 MB at a time
+            variants["hugepages_variant"] = {"malloc_hugepages": True}
     # the defaults' fresh processes and every variant's in turn, so that their speeds compare
     memory = train_memory_in_turn(128, dev, {"defaults": model, **{k: {**model, **v} for k, v in variants.items()}},
                                   runs=runs, steps=steps)
@@ -773,7 +782,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         result[key] = {**switches, **memory[key]}
         if quick:
             continue
-        if "malloc_mmap_threshold_mb" in switches:  # the same useful FLOPs as the defaults
+        if _whole_process(switches):  # the same useful FLOPs as the defaults
             speed, flops = result[key]["train_b128_fresh_process_samples_per_s"], result["train_b128_flops_per_sample"]
         else:
             step = train_step(128, dev, repeats, warmup, **{**model, **switches})
@@ -798,7 +807,14 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
 
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
 MEMORY_VARIANTS = ("plain_gru_variant", "recompute_gru_variant", "recompute_variant", "allocator_variant",
-                   "recompute_gru_allocator_variant", "low_memory_variant", "low_memory_no_hugepages_variant")
+                   "recompute_gru_allocator_variant", "low_memory_variant", "low_memory_no_hugepages_variant",
+                   "hugepages_variant")
+
+
+def _whole_process(switches: dict[str, Any]) -> bool:
+    """Whether a variant's settings hold for a whole process (malloc's), so that only its own fresh
+    processes can time it."""
+    return "malloc_mmap_threshold_mb" in switches or "malloc_hugepages" in switches
 
 
 def format_report(result: dict[str, Any]) -> str:
@@ -857,7 +873,7 @@ def format_report(result: dict[str, Any]) -> str:
         live = variant.get("train_b128_live_peak_mb")
         speed = ""
         if variant.get("train_b128_samples_per_s") is not None:
-            where = "in its own processes " if "malloc_mmap_threshold_mb" in variant else ""
+            where = "in its own processes " if _whole_process(variant) else ""
             speed = (f"{variant['train_b128_samples_per_s']:.1f} samples/s {where}"
                      f"({100 * variant['train_b128_flop_fraction']:.1f}% of the matmul rate), ")
         lines.append(f"with {switches}: train b128 {speed}peak memory {variant['train_b128_peak_mb']:.0f} MB "

@@ -80,6 +80,8 @@ def test_fresh_processes_apply_the_allocator_setting_and_are_timed():
     assert off["malloc_hugepages_tunable"] == want_off
     plain = bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, **TINY)
     assert plain["malloc_hugepages_tunable"] is None  # without the threshold the environment is left alone
+    huge = bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, malloc_hugepages=True, **TINY)
+    assert huge["malloc_hugepages_tunable"] == hugepage_tunables()  # asked for: on without a threshold too
     with pytest.raises(subprocess.CalledProcessError):  # the setting is applied in each process, checked
         bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, malloc_mmap_threshold_mb=64, **TINY)
 

@@ -188,8 +188,8 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "ATen call, in the first of those processes): the difference is mostly freed memory that "
               "the allocator keeps resident. The switches trade time for memory; the FLOPs counted are the "
               "useful ones (what is recomputed counts once). The allocator setting "
-              "`train.malloc_mmap_threshold_mb` (glibc's malloc maps every block of at least that many MB on "
-              "its own and returns it when freed; each row names its value) "
+              "`train.malloc_mmap_threshold_mb` (glibc's malloc maps every block of at least that many MB that "
+              "its heap has no room for on its own and returns it when freed; each row names its value) "
               "holds for a whole process, so the speed of a row with it is that of the steps after the first "
               "in those fresh processes (the last column, for every row). The fresh processes of all the rows "
               "ran in turn, one of each row per round, so that the last column compares the rows on a host "
@@ -197,7 +197,9 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "`omm-pem train` starts itself again with glibc's huge-page tunable when that setting is "
               "given and the kernel hands out transparent huge pages only on request "
               "(`omm_pem.allocator.exec_with_hugepages`); the rows show the `GLIBC_TUNABLES` value their "
-              "processes started with (`glibc.malloc.hugetlb=0`: the same setting without huge pages).",
+              "processes started with (`glibc.malloc.hugetlb=0`: the same setting without huge pages; the "
+              "tunable alone: the defaults with huge pages, which `omm-pem train` does not start itself "
+              "with).",
               "",
               "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
               "| live peak | samples/s in the fresh processes |", "|---|---|---|---|---|---|---|"]  # fmt: skip
