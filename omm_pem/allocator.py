@@ -24,8 +24,11 @@ With transparent huge pages (THP) it maps 2 MB at a time. Where the kernel gives
 memory that asks (``/sys/kernel/mm/transparent_hugepage/enabled`` reads ``madvise``, the common
 default), glibc 2.35 and later asks for them when started with the tunable
 ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``. A tunable is read once, when the process starts, so
-:func:`exec_with_hugepages` starts the process again with it: ``omm-pem train`` does so when
-``train.malloc_mmap_threshold_mb`` is set. Where THP is ``always`` every mapping gets them
+:func:`exec_with_hugepages` starts the process again with it: ``omm-pem train`` does so unless
+``train.malloc_hugepages`` is false. It helps without the threshold too: glibc gives part of its
+heap back to the system between training steps, and the next step faults it in again (the
+defaults ran 1.14 times as fast with it in the benchmark's fresh processes, at the same resident
+peak). Where THP is ``always`` every mapping gets them
 already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets ``glibc.malloc.hugetlb``
 (set it to 0 to opt out), nothing changes.
 """

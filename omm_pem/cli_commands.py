@@ -83,8 +83,9 @@ def train(args: argparse.Namespace) -> int:
     config = resolve_config(args)
     if args.out:
         config = apply_overrides(config, [f"train.out_dir={args.out}"])
-    if config.train.malloc_mmap_threshold_mb is not None and getattr(args, "own_command_line", False):
-        # the blocks malloc maps on their own cost a page fault per 4 kB; with huge pages, per 2 MB
+    if config.train.malloc_hugepages and getattr(args, "own_command_line", False):
+        # the heap glibc gives back between steps and the blocks it maps on their own fault in again
+        # at every step: a page fault per 4 kB, with huge pages per 2 MB
         from .allocator import exec_with_hugepages
 
         try:

@@ -105,13 +105,20 @@ class TrainConfig:
         malloc_mmap_threshold_mb (float | None): glibc only: from the start of training, malloc
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
-            for some speed. At 8 (0.93 times the defaults' speed on the current benchmark page,
-            docs/benchmarks.md), or at 12 with ``model.recompute_gru``, batch-128 training of the
-            default model stays under 1 GB. ``omm-pem train`` then also starts itself again with
-            malloc's transparent huge pages where the kernel gives them on request
-            (:func:`omm_pem.allocator.exec_with_hugepages`), which takes back part of the speed
-            (1.05 to 1.45 times in the benchmark's runs so far, 1.26 on the current page).
-            None (default): the allocator is left alone.
+            for some speed. At 8 (0.85 times the speed of the defaults with huge pages on the
+            current benchmark page, docs/benchmarks.md), or at 12 with ``model.recompute_gru``,
+            batch-128 training of the default model stays under 1 GB. None (default): the
+            threshold is left to glibc.
+        malloc_hugepages (bool): ``omm-pem train`` starts itself again with glibc's tunable
+            ``glibc.malloc.hugetlb=1`` where the kernel gives transparent huge pages only on
+            request (:func:`omm_pem.allocator.exec_with_hugepages`): malloc's memory then faults
+            in 2 MB at a time instead of 4 kB. glibc returns part of its heap to the system between
+            training steps and the next step faults it in again; the blocks mapped on their own
+            (``malloc_mmap_threshold_mb``) fault in at every step. In the benchmark's fresh
+            processes it gave the defaults 1.14 times their speed at the same resident peak, and
+            the allocator settings 1.05 to 1.45 times. A ``GLIBC_TUNABLES`` that sets the tunable
+            already is left as it is. Default True; ``train()`` called from Python never starts
+            a process again.
     """
 
     epochs: int = 500
@@ -129,6 +136,7 @@ class TrainConfig:
     out_dir: str = "runs/default"
     find_unused_parameters: bool = False
     malloc_mmap_threshold_mb: float | None = None
+    malloc_hugepages: bool = True
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "val_every", "log_every"):
@@ -145,6 +153,8 @@ class TrainConfig:
         threshold = self.malloc_mmap_threshold_mb
         _require(threshold is None or valid_threshold_mb(threshold),
                  "train.malloc_mmap_threshold_mb", f"a number in (0, {MAX_MMAP_THRESHOLD_MB:g}] or null", threshold)
+        _require(isinstance(self.malloc_hugepages, bool), "train.malloc_hugepages", "true or false",
+                 self.malloc_hugepages)
 
 
 @dataclass

@@ -61,7 +61,8 @@ __all__ = ["train", "TrainResult", "seed_everything", "RESUMABLE_KEYS"]
 
 #: Config keys a resumed run may change; any other difference from the checkpoint is an error.
 RESUMABLE_KEYS = ("train.epochs", "train.patience", "train.num_workers", "train.device", "train.log_every",
-                  "train.out_dir", "train.malloc_mmap_threshold_mb", "data.root", "eval")  # fmt: skip
+                  "train.out_dir", "train.malloc_mmap_threshold_mb", "train.malloc_hugepages", "data.root",
+                  "eval")  # fmt: skip
 
 
 @dataclass

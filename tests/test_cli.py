@@ -120,6 +120,23 @@ def test_main_called_with_arguments_never_starts_the_process_again(monkeypatch, 
     assert calls[1] == [sys.executable, *sys.orig_argv[1:]]
 
 
+def test_train_starts_again_with_huge_pages_unless_told_not_to(monkeypatch, tmp_path):
+    """``omm-pem train`` asks for malloc's huge pages by default, without an allocator threshold too;
+    ``train.malloc_hugepages=false`` keeps the process as it is."""
+    import omm_pem.allocator
+    import omm_pem.train
+
+    calls = []
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", lambda argv: calls.append("exec"))
+    done = types.SimpleNamespace(history=[], best_checkpoint=None, last_checkpoint=None)
+    monkeypatch.setattr(omm_pem.train, "train",
+                        lambda config, **kw: calls.append(config.train.malloc_hugepages) or done)
+    for extra, want in (([], ["exec", True]), (["--set", "train.malloc_hugepages=false"], [False])):
+        calls.clear()
+        monkeypatch.setattr(sys, "argv", ["omm-pem", "train", *SMALL, *extra, "--out", str(tmp_path), "--no-progress"])
+        assert cli.main() == 0 and calls == want
+
+
 def test_evaluate_writes_the_table(workspace, tmp_path, capsys):
     code, out, _ = run(capsys, "evaluate", workspace / "run" / "best.pt", "--rows", "ours", "w/ GT", "--out", tmp_path)
     assert code == 0 and "| Ours |" in out and "| w/ GT |" in out

@@ -96,6 +96,7 @@ def test_unknown_keys_list_close_matches(key: str, close: str, tmp_path: Path) -
     ("train.malloc_mmap_threshold_mb=0", "train.malloc_mmap_threshold_mb"),
     ("train.malloc_mmap_threshold_mb=64", "train.malloc_mmap_threshold_mb"),
     ("train.malloc_mmap_threshold_mb=true", "train.malloc_mmap_threshold_mb"),
+    ("train.malloc_hugepages=2", "train.malloc_hugepages"),
     ("eval.three_way=maybe", "eval.three_way"),
 ])  # fmt: skip
 def test_bad_values_name_the_key(override: str, named: str) -> None:
