@@ -194,12 +194,12 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "in those fresh processes (the last column, for every row). The fresh processes of all the rows "
               "ran in turn, one of each row per round, so that the last column compares the rows on a host "
               "whose speed drifts. "
-              "`omm-pem train` starts itself again with glibc's huge-page tunable when that setting is "
-              "given and the kernel hands out transparent huge pages only on request "
-              "(`omm_pem.allocator.exec_with_hugepages`); the rows show the `GLIBC_TUNABLES` value their "
+              "`omm-pem train` starts itself again with glibc's huge-page tunable where the kernel hands "
+              "out transparent huge pages only on request (`train.malloc_hugepages`, on by default; "
+              "`omm_pem.allocator.exec_with_hugepages`); the rows show the `GLIBC_TUNABLES` value their "
               "processes started with (`glibc.malloc.hugetlb=0`: the same setting without huge pages; the "
-              "tunable alone: the defaults with huge pages, which `omm-pem train` does not start itself "
-              "with).",
+              "tunable alone: the defaults as `omm-pem train` runs them). The rows without it, the first "
+              "included, ran without huge pages, in this process and in their fresh ones.",
               "",
               "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
               "| live peak | samples/s in the fresh processes |", "|---|---|---|---|---|---|---|"]  # fmt: skip
