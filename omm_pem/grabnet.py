@@ -166,20 +166,25 @@ class ResBlock(nn.Module):
         self.skip = None if in_features == out_features else nn.Linear(in_features, out_features)
         self.negative_slope = negative_slope
 
-    def forward(self, x: torch.Tensor | Sequence[Part], row_weight: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor | Sequence[Part], row_weight: torch.Tensor | None = None,
+                joined: dict | None = None) -> torch.Tensor:
         """``x``: the (R, Fin) input, or its column blocks in order (see :data:`Part`), never joined
-        while gradients are recorded (the joined input would be one more tensor kept for backward)."""
+        while gradients are recorded (the joined input would be one more tensor kept for backward).
+        ``joined``: a dict shared by the layers that read the same blocks (both of Φ's blocks), in
+        which the plain columns joined with a :class:`CentredPose`'s centroid columns are made and
+        kept for backward once (see :func:`_linear`)."""
         act = self.negative_slope
         # LeakyReLU with a positive slope runs in place: its backward reads the sign of its output,
         # so the pre-activation need not be kept.
-        h = F.leaky_relu(self.bn1(_linear(self.fc1, x), row_weight), act, inplace=True)
+        joined = {} if joined is None else joined  # fc1 and skip read the same blocks
+        h = F.leaky_relu(self.bn1(_linear(self.fc1, x, joined), row_weight), act, inplace=True)
         h = self.bn2(self.fc2(h), row_weight)
         if self.skip is None:
             skip = _join(x)
             return F.leaky_relu(skip + h, act, inplace=True)
         # only added to h: its backward needs the sign alone (one byte per value), and the sum can
         # take its place, so the block's peak holds one (R, Fout) tensor fewer
-        skip = _leaky_relu_keeping_sign(_linear(self.skip, x), act)
+        skip = _leaky_relu_keeping_sign(_linear(self.skip, x, joined), act)
         return F.leaky_relu(skip.add_(h), act, inplace=True)
 
 
@@ -264,12 +269,14 @@ def _width(part: Part) -> int:
     return part.shape[-1] if isinstance(part, torch.Tensor) else part[0].shape[-1]
 
 
-def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Tensor:
+def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part], joined: dict | None = None) -> torch.Tensor:
     """``layer`` applied to the input that ``parts`` stand for, as ``b + sum_k W_k part_k``.
 
     A ``(table, index)`` block costs one product per table row, gathered to the R rows. Plain blocks
     are multiplied in place of their concatenation while gradients are recorded; without gradients
-    they are joined, as one product is faster.
+    they are joined, as one product is faster. A :class:`CentredPose`'s D centroid columns join the
+    first plain block's product; ``joined`` (a dict) keeps that join for other layers that read the
+    same blocks, so that it is made, and kept for backward, once.
     """
     if isinstance(parts, torch.Tensor):
         return layer(parts)
@@ -301,8 +308,13 @@ def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part]) -> torch.Ten
         # machine's matrix rate, while D more columns of a wider product cost little
         if products:
             (first, w), rest = products[0], products[1:]
-            products = [(torch.cat([first, *(c for c, _ in centroids)], dim=-1),
-                         torch.cat([w, *(v for _, v in centroids)])), *rest]
+            key = (id(first), *(id(c) for c, _ in centroids))  # alive as long as the parts are
+            columns = None if joined is None else joined.get(key)
+            if columns is None:
+                columns = torch.cat([first, *(c for c, _ in centroids)], dim=-1)
+                if joined is not None:
+                    joined[key] = columns
+            products = [(columns, torch.cat([w, *(v for _, v in centroids)])), *rest]
         else:
             products = centroids
     for part, w in products:
@@ -467,8 +479,9 @@ class GrabNetRefiner(nn.Module):
             )  # (U,)
             x0.insert(0, (self.bps_norm(bps, uses), bps_index))
         x0 = _joined_runs(x0)  # (R, P + cond) alone where every block is plain
-        h = self.block1(x0[0] if len(x0) == 1 else x0, row_weight)
-        h = self.block2([*x0, h], row_weight)  # the input [X0, h] of CoarseNet's second block
+        joined: dict = {}  # both blocks' first layers read X0's blocks: their joins are made once
+        h = self.block1(x0[0] if len(x0) == 1 else x0, row_weight, joined)
+        h = self.block2([*x0, h], row_weight, joined)  # the input [X0, h] of CoarseNet's second block
         return self.head(h)  # (R, A·D + F)
 
     def _recomputed_forward(self, parts, bps, row_weight, bps_index) -> torch.Tensor:

@@ -273,6 +273,29 @@ def test_the_centroid_columns_join_the_plain_blocks_product():
     assert not [p for p in products if D in {n for shape in p for n in shape}], products
 
 
+def test_the_centroid_columns_are_joined_once_for_all_first_layers():
+    """Φ's four first layers (fc1 and skip of both blocks) read the same plain blocks: the join of
+    the first of them (here the normalised BPS, P columns) with the D centroid columns is made
+    once, one (R, P + D) tensor kept for backward."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    R, U = 12, 3
+    phi = make_phi().train()
+    context, markers, bps, side = inputs(R)
+    widths = []
+
+    class Cats(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            if func is torch.ops.aten.cat.default:
+                widths.append(tuple(out.shape))
+            return out
+
+    with Cats():
+        phi(context[:U], markers, bps, side, context_index=torch.arange(R) % U)
+    assert widths.count((R, 8 + 3)) == 1, widths
+
+
 def test_folded_evaluation_equals_the_batchnorms_and_follows_parameter_changes():
     """In evaluation without gradients Φ runs with its BatchNorms folded into the products: the same
     arms as the plain path (``fold_in_eval=False``), also after the weights or the statistics change
