@@ -27,8 +27,8 @@ default), glibc 2.35 and later asks for them when started with the tunable
 :func:`exec_with_hugepages` starts the process again with it: ``omm-pem train`` does so unless
 ``train.malloc_hugepages`` is false. It helps without the threshold too: glibc gives part of its
 heap back to the system between training steps, and the next step faults it in again (the
-defaults ran 1.14 times as fast with it in the benchmark's fresh processes, at the same resident
-peak). Where THP is ``always`` every mapping gets them
+defaults ran 1.09 and 1.14 times as fast with it in two runs of the benchmark's fresh processes,
+at resident peaks 35 and 2 MB higher). Where THP is ``always`` every mapping gets them
 already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets ``glibc.malloc.hugetlb``
 (set it to 0 to opt out), nothing changes.
 """
