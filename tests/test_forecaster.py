@@ -6,6 +6,7 @@ import dataclasses
 
 import pytest
 import torch
+from aten_calls import AtenCalls
 
 from omm_pem import BimanualForecaster, ForecasterConfig, ForecastLoss, Skeleton
 from omm_pem.data.random_batch import random_batch
@@ -193,24 +194,16 @@ def test_an_eval_rollout_takes_the_refiners_bps_products_once(mode):
 def test_the_heads_features_get_one_gradient_without_zero_padded_slices():
     """The heads read g (R, N+1, H) as the objects' rows and the human's row: its gradient is put
     together by one cat of theirs, not by padding each with zeros to g's shape and adding the two."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     cfg = tiny()
     batch = tiny_batch(cfg, B=4)
     model = BimanualForecaster(cfg).train()
-    shapes, padded = [], []
+    shapes = []
     for heads in (model.rec_heads, model.fc_heads):
         heads.register_forward_pre_hook(lambda module, args: shapes.append(tuple(args[0].shape)))
     loss = ForecastLoss(torch.tensor(cfg.arm_index))(model(batch), batch)["total"]
-
-    class Padding(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            out = func(*args, **(kwargs or {}))
-            if func in (torch.ops.aten.select_backward.default, torch.ops.aten.slice_backward.default):
-                padded.append(tuple(out.shape))
-            return out
-
-    with Padding():
+    with AtenCalls() as calls:
         loss.backward()
+    padding = (torch.ops.aten.select_backward.default, torch.ops.aten.slice_backward.default)
+    padded = [tuple(c.out.shape) for c in calls.seen if c.func in padding]
     assert shapes and all(len(s) == 3 and s[1] == cfg.num_objects + 1 for s in shapes)
     assert not set(padded) & set(shapes), (padded, shapes)

@@ -6,6 +6,7 @@ import copy
 
 import pytest
 import torch
+from aten_calls import AtenCalls
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.nn import functional as F
@@ -238,8 +239,6 @@ def test_the_centroid_columns_join_the_plain_blocks_product():
     the plain columns with the D centroid columns appended: no (R, D) x (D, out) product of its own,
     whose weight gradient, a (D, R) x (R, out) product, runs far below the matrix rate. The output
     and every gradient are those of the layer over the joined rows (float64)."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     from omm_pem.grabnet import CentredPose, _linear, _rows
 
     g = torch.Generator().manual_seed(0)
@@ -252,19 +251,17 @@ def test_the_centroid_columns_join_the_plain_blocks_product():
     plain = torch.randn(R, F, generator=g, dtype=torch.float64, requires_grad=True)
     index = torch.randint(0, U, (R,), generator=g)
     pose = CentredPose(table, index, centroid, keep)
-    products = []
 
-    class Products(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            if func._overloadpacket in (torch.ops.aten.mm, torch.ops.aten.addmm, torch.ops.aten.addmm_):
-                products.append([tuple(t.shape) for t in args if isinstance(t, torch.Tensor) and t.dim() == 2])
-            return func(*args, **(kwargs or {}))
+    def matmul_shapes(calls):  # the 2-D operands' shapes of each matrix product
+        return [[tuple(t.shape) for t in c.args if isinstance(t, torch.Tensor) and t.dim() == 2] for c in calls
+                if c.func._overloadpacket in (torch.ops.aten.mm, torch.ops.aten.addmm, torch.ops.aten.addmm_)]
 
     leaves = [poses, centroid, plain, *layer.parameters()]
-    with Products():
+    with AtenCalls() as calls:
         out = _linear(layer, [pose, plain])
-        forward = list(products)
+        forward = matmul_shapes(calls.seen)
         grads = torch.autograd.grad(out.square().sum(), leaves, retain_graph=True)
+    products = matmul_shapes(calls.seen)
     want = layer(torch.cat([_rows(pose), plain], dim=-1))
     torch.testing.assert_close(out, want)
     for a, b in zip(grads, torch.autograd.grad(want.square().sum(), leaves), strict=True):
@@ -277,22 +274,12 @@ def test_the_centroid_columns_are_joined_once_for_all_first_layers():
     """Φ's four first layers (fc1 and skip of both blocks) read the same plain blocks: the join of
     the first of them (here the normalised BPS, P columns) with the D centroid columns is made
     once, one (R, P + D) tensor kept for backward."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     R, U = 12, 3
     phi = make_phi().train()
     context, markers, bps, side = inputs(R)
-    widths = []
-
-    class Cats(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            out = func(*args, **(kwargs or {}))
-            if func is torch.ops.aten.cat.default:
-                widths.append(tuple(out.shape))
-            return out
-
-    with Cats():
+    with AtenCalls() as calls:
         phi(context[:U], markers, bps, side, context_index=torch.arange(R) % U)
+    widths = [tuple(c.out.shape) for c in calls.seen if c.func is torch.ops.aten.cat.default]
     assert widths.count((R, 8 + 3)) == 1, widths
 
 
