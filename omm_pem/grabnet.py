@@ -280,6 +280,7 @@ def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part], joined: dict
     """
     if isinstance(parts, torch.Tensor):
         return layer(parts)
+    joined = {} if joined is None else joined
     width = sum(_width(p) for p in parts)
     if width != layer.in_features:
         raise ValueError(f"x: expected {layer.in_features} input columns in all, got {width}")
@@ -309,11 +310,9 @@ def _linear(layer: nn.Linear, parts: torch.Tensor | Sequence[Part], joined: dict
         if products:
             (first, w), rest = products[0], products[1:]
             key = (id(first), *(id(c) for c, _ in centroids))  # alive as long as the parts are
-            columns = None if joined is None else joined.get(key)
-            if columns is None:
-                columns = torch.cat([first, *(c for c, _ in centroids)], dim=-1)
-                if joined is not None:
-                    joined[key] = columns
+            if key not in joined:
+                joined[key] = torch.cat([first, *(c for c, _ in centroids)], dim=-1)
+            columns = joined[key]
             products = [(columns, torch.cat([w, *(v for _, v in centroids)])), *rest]
         else:
             products = centroids
