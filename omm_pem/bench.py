@@ -18,7 +18,8 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   (:func:`train_memory_in_turn`; CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
   (:func:`train_memory`: what was allocated, before the allocator's kept pages), also, on a CPU,
-  with ``nn.GRU`` in place of the lean graph GRUs (``lean_gru=False``), with the
+  with ``nn.GRU`` in place of the lean graph GRUs (``lean_gru=False``), with Φ's blocks keeping
+  their inner layers' activations (``lean_refiner=False``), with the
   memory-for-time switches ``recompute_gru`` and ``recompute_refiner``, and on a CPU with glibc
   with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
   :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes, which get malloc's huge pages
@@ -194,7 +195,7 @@ def _loss_fn(model, device):
 
 def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int, **config) -> dict[str, float]:
     """Median forward, backward and optimiser times of one training step, and FLOPs per sample."""
-    from .grabnet import GrabNetRefiner
+    from .grabnet import GrabNetRefiner, ResBlock
     from .graph_gru import GraphGRU
 
     model, batch = _model_and_batch(batch_size, device, **config)
@@ -218,17 +219,18 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
         if i >= warmup:
             for name, value in zip(parts, (t1 - t0, t2 - t1, t3 - t2), strict=True):
                 parts[name].append(value)
-    # Useful FLOPs: what is recomputed in the backward pass (``recompute_gru``, ``recompute_refiner``)
-    # is counted once.
-    lean = [m for m in model.modules() if isinstance(m, (GraphGRU, GrabNetRefiner))]
-    recompute = [m.recompute for m in lean]
-    for m in lean:
-        m.recompute = False
+    # Useful FLOPs: what is recomputed in the backward pass (``recompute_gru``, ``recompute_refiner``,
+    # the products that Φ's lean blocks take again) is counted once.
+    switches = [(m, "recompute") for m in model.modules() if isinstance(m, (GraphGRU, GrabNetRefiner))]
+    switches += [(m, "lean") for m in model.modules() if isinstance(m, ResBlock)]
+    flags = [getattr(m, name) for m, name in switches]
+    for m, name in switches:
+        setattr(m, name, False)
     with flop_counter() as counter:
         loss = loss_fn(model(batch), batch)["total"]
         loss.backward()
-    for m, flag in zip(lean, recompute, strict=True):
-        m.recompute = flag
+    for (m, name), flag in zip(switches, flags, strict=True):
+        setattr(m, name, flag)
     result = {name: statistics.median(values) for name, values in parts.items()}
     result["step"] = sum(result.values())
     result["samples_per_s"] = batch_size / result["step"]
@@ -450,12 +452,12 @@ LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
 
 #: The defaults' model with the allocator setting alone (``allocator_variant``): malloc mapping
 #: every block of at least this many MB on its own. It computes what the defaults compute.
-ALLOCATOR_MMAP_THRESHOLD_MB = 8.0
+ALLOCATOR_MMAP_THRESHOLD_MB = 12.0
 
 #: A setting between the defaults and the low-memory one (``recompute_gru_allocator_variant``): the
 #: graph GRUs' recomputation alone, and malloc mapping every block of at least this many MB on its
-#: own. Fewer blocks are mapped than at 8 MB, so fewer pages fault in every step.
-RECOMPUTE_GRU_MMAP_THRESHOLD_MB = 12.0
+#: own. Fewer blocks are mapped than at :data:`ALLOCATOR_MMAP_THRESHOLD_MB`, so fewer pages fault in every step.
+RECOMPUTE_GRU_MMAP_THRESHOLD_MB = 16.0
 
 
 def train_memory(batch_size: int, device: torch.device, runs: int = PEAK_RUNS, steps: int = PEAK_STEPS,
@@ -763,6 +765,8 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     else:
         # nn.GRU through autograd, the plain path the lean graph GRUs replace on a CPU
         plain_gru = {"plain_gru_variant": {"lean_gru": False}} if dev.type == "cpu" else {}
+        # Φ's blocks keeping their inner layers' activations, the plain path the lean blocks replace
+        plain_gru["plain_refiner_variant"] = {"lean_refiner": False}
         variants = {**plain_gru, "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
                     "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
         if has_low:
@@ -806,9 +810,9 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
 
 
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
-MEMORY_VARIANTS = ("plain_gru_variant", "recompute_gru_variant", "recompute_variant", "allocator_variant",
-                   "recompute_gru_allocator_variant", "low_memory_variant", "low_memory_no_hugepages_variant",
-                   "hugepages_variant")
+MEMORY_VARIANTS = ("plain_gru_variant", "plain_refiner_variant", "recompute_gru_variant", "recompute_variant",
+                   "allocator_variant", "recompute_gru_allocator_variant", "low_memory_variant",
+                   "low_memory_no_hugepages_variant", "hugepages_variant")
 
 
 def _whole_process(switches: dict[str, Any]) -> bool:
@@ -867,7 +871,7 @@ def format_report(result: dict[str, Any]) -> str:
         variant = result.get(key)
         if not variant:
             continue
-        settings = ("lean_gru", "recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb",
+        settings = ("lean_gru", "lean_refiner", "recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb",
                     "malloc_hugepages_tunable")
         switches = ", ".join(f"{k}={variant[k]}" for k in settings if variant.get(k) is not None)
         live = variant.get("train_b128_live_peak_mb")

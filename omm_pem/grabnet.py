@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 from torch.utils.checkpoint import checkpoint
 
@@ -110,10 +111,8 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
         if row_weight is None and x.shape[0] > 1:
             if not self._frozen:
                 return super().forward(x)
-            # the fused kernel with copies of the running statistics, which take its update and
-            # are dropped: the same output, and the same tensors kept for backward
-            copies = [None if t is None else t.clone() for t in (self.running_mean, self.running_var)]
-            return F.batch_norm(x, *copies, self.weight, self.bias, True, self.momentum or 0.0, self.eps)
+            mean, var, momentum = self._fused_statistics()
+            return F.batch_norm(x, mean, var, self.weight, self.bias, True, momentum, self.eps)
         if row_weight is None:  # a single row; unlike nn.BatchNorm1d this is allowed
             row_weight = x.new_ones(x.shape[0])
         w = row_weight.to(x.dtype)[:, None]  # (R, 1)
@@ -121,15 +120,30 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
         safe_n = n.clamp_min(1.0)
         mean = (x * w).sum(0) / safe_n
         var = ((x - mean) ** 2 * w).sum(0) / safe_n
-        if not self._frozen:
+        if not self._frozen and self.track_running_stats:
             with torch.no_grad():
-                momentum = self.momentum * (n > 1).to(x.dtype)
+                factor = 1.0 / float(self.num_batches_tracked + 1) if self.momentum is None else self.momentum
+                momentum = factor * (n > 1).to(x.dtype)  # the cumulative average where momentum is None
                 unbiased = var * n / (n - 1).clamp_min(1.0)
                 self.running_mean.lerp_(mean.detach(), momentum)
                 self.running_var.lerp_(unbiased.detach(), momentum)
                 self.num_batches_tracked.add_(1)
         out = (x - mean) * torch.rsqrt(var + self.eps)
         return out * self.weight + self.bias if self.affine else out
+
+    def _fused_statistics(self) -> tuple[torch.Tensor | None, torch.Tensor | None, float]:
+        """The running mean, the running variance and the momentum that a training call of the
+        fused kernel takes, as ``nn.BatchNorm1d.forward`` passes them (counting the batch where it
+        tracks statistics; ``momentum=None``: the cumulative average). While frozen: copies of the
+        running statistics, which take the kernel's update and are dropped, so that the output and
+        what is kept for backward are those of an unfrozen call."""
+        if not self.track_running_stats:
+            return None, None, 0.0
+        if self._frozen:
+            return self.running_mean.clone(), self.running_var.clone(), 0.0
+        self.num_batches_tracked.add_(1)
+        momentum = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
+        return self.running_mean, self.running_var, momentum
 
 
 @contextlib.contextmanager
@@ -152,12 +166,19 @@ class ResBlock(nn.Module):
         out_features (int): Fout.
         hidden (int): width of the inner layer.
         negative_slope (float): LeakyReLU slope. Default 0.2.
+        lean (bool): in training with gradients, the inner layer BN₂(fc2(act(BN₁(z)))) keeps
+            only fc1's output z for the backward pass and takes its activation and ``fc2``'s
+            output again there (:class:`_LeanInnerLayer`; one (R, hidden) × (hidden, Fout)
+            product more): an (R, hidden) and an (R, Fout) tensor less between the two passes.
+            The outputs, gradients and statistics are those without it (``tests/test_grabnet.py``).
+            With row weights (the weighted statistics) the block runs as without it. Default True.
 
     Shape:
         x: (R, Fin) -> (R, Fout)
     """
 
-    def __init__(self, in_features: int, out_features: int, hidden: int, negative_slope: float = 0.2):
+    def __init__(self, in_features: int, out_features: int, hidden: int, negative_slope: float = 0.2,
+                 lean: bool = True):
         super().__init__()
         self.fc1 = nn.Linear(in_features, hidden)
         self.bn1 = MaskedBatchNorm1d(hidden)
@@ -165,6 +186,7 @@ class ResBlock(nn.Module):
         self.bn2 = MaskedBatchNorm1d(out_features)
         self.skip = None if in_features == out_features else nn.Linear(in_features, out_features)
         self.negative_slope = negative_slope
+        self.lean = bool(lean)
 
     def forward(self, x: torch.Tensor | Sequence[Part], row_weight: torch.Tensor | None = None,
                 joined: dict | None = None) -> torch.Tensor:
@@ -175,10 +197,9 @@ class ResBlock(nn.Module):
         kept for backward once (see :func:`_linear`)."""
         act = self.negative_slope
         # LeakyReLU with a positive slope runs in place: its backward reads the sign of its output,
-        # so the pre-activation need not be kept.
+        # so the pre-activation need not be kept
         joined = {} if joined is None else joined  # fc1 and skip read the same blocks
-        h = F.leaky_relu(self.bn1(_linear(self.fc1, x, joined), row_weight), act, inplace=True)
-        h = self.bn2(self.fc2(h), row_weight)
+        h = _inner_layer(self, _linear(self.fc1, x, joined), row_weight)
         if self.skip is None:
             skip = _join(x)
             return F.leaky_relu(skip + h, act, inplace=True)
@@ -186,6 +207,79 @@ class ResBlock(nn.Module):
         # take its place, so the block's peak holds one (R, Fout) tensor fewer
         skip = _leaky_relu_keeping_sign(_linear(self.skip, x, joined), act)
         return F.leaky_relu(skip.add_(h), act, inplace=True)
+
+
+def _inner_layer(block: ResBlock, z: torch.Tensor, row_weight: torch.Tensor | None) -> torch.Tensor:
+    """``bn2(fc2(leaky_relu(bn1(z))))``, the block's inner layer from fc1's output z (R, hidden).
+
+    With ``block.lean``, in training with gradients and the fused statistics (every row counts,
+    more than one row): :class:`_LeanInnerLayer`, which keeps z alone for the backward pass.
+    Otherwise the modules as they are."""
+    act = block.negative_slope
+    fused = block.lean and block.training and row_weight is None and z.shape[0] > 1
+    if not (fused and torch.is_grad_enabled()):
+        h = F.leaky_relu(block.bn1(z, row_weight), act, inplace=True)
+        return block.bn2(block.fc2(h), row_weight)
+    bn1, fc2, bn2 = block.bn1, block.fc2, block.bn2
+    return _LeanInnerLayer.apply(z, bn1.weight, bn1.bias, fc2.weight, fc2.bias, bn2.weight, bn2.bias,
+                                 (*bn1._fused_statistics(), bn1.eps), (*bn2._fused_statistics(), bn2.eps), act)
+
+
+class _LeanInnerLayer(torch.autograd.Function):
+    r"""A ResBlock's inner layer in training, keeping its input z, the weights and the batch
+    statistics for the backward pass, and nothing of size R else:
+
+    .. math::
+        u = \mathrm{BN}_1(z),\quad h = \mathrm{LeakyReLU}(u),\quad y = \mathrm{BN}_2(h W_2^	op + b_2)
+
+    Autograd would keep h (for W₂'s gradient and the activation's) and ``h W₂ᵀ + b₂`` (for BN₂'s
+    backward): an (R, hidden) and an (R, Fout) tensor. The backward pass takes both again from z,
+    with the same kernels (BN₁'s output from PyTorch's batch norm over z, the same ``addmm``), and
+    then runs PyTorch's backward kernels in autograd's order: the gradients are autograd's bit for
+    bit on a CPU (``tests/test_grabnet.py``), for one more (R, hidden) × (hidden, Fout) product and
+    one more pass of BN₁. Gradients of the gradients are not supported.
+
+    ``stats1``, ``stats2``: (running mean, running variance, momentum, eps) of each BatchNorm, as
+    :meth:`MaskedBatchNorm1d._fused_statistics` gives them; the forward pass updates them once.
+    """
+
+    @staticmethod
+    def forward(ctx, z, gamma1, beta1, weight, bias, gamma2, beta2, stats1, stats2, slope):
+        u, mean1, invstd1 = torch.native_batch_norm(z, gamma1, beta1, *stats1[:2], True, *stats1[2:])
+        h = F.leaky_relu(u, slope, inplace=True)
+        y, mean2, invstd2 = torch.native_batch_norm(_affine(h, weight, bias), gamma2, beta2, *stats2[:2], True,
+                                                    *stats2[2:])
+        ctx.save_for_backward(z, gamma1, beta1, mean1, invstd1, weight, bias, gamma2, mean2, invstd2)
+        ctx.eps = stats1[3], stats2[3]
+        ctx.slope, ctx.has_beta = slope, (beta1 is not None, beta2 is not None)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        z, gamma1, beta1, mean1, invstd1, weight, bias, gamma2, mean2, invstd2 = ctx.saved_tensors
+        needs, (eps1, eps2) = ctx.needs_input_grad, ctx.eps
+        h = F.leaky_relu(torch.native_batch_norm(z, gamma1, beta1, None, None, True, 0.0, eps1)[0], ctx.slope,
+                         inplace=True)  # as in the forward pass
+        mask2 = [True, gamma2 is not None and needs[5], ctx.has_beta[1] and needs[6]]
+        d_z2, d_gamma2, d_beta2 = torch.ops.aten.native_batch_norm_backward(
+            grad, _affine(h, weight, bias), gamma2, None, None, mean2, invstd2, True, eps2, mask2)
+        d_weight = d_z2.t() @ h if needs[3] else None  # as autograd's F.linear backward
+        d_bias = d_z2.sum(0) if needs[4] else None
+        d_h = d_z2 @ weight
+        del d_z2
+        d_u = torch.ops.aten.leaky_relu_backward(d_h, h, ctx.slope, True)
+        del d_h, h
+        mask1 = [needs[0], gamma1 is not None and needs[1], ctx.has_beta[0] and needs[2]]
+        d_z, d_gamma1, d_beta1 = torch.ops.aten.native_batch_norm_backward(
+            d_u, z, gamma1, None, None, mean1, invstd1, True, eps1, mask1)
+        return (d_z if mask1[0] else None, d_gamma1 if mask1[1] else None, d_beta1 if mask1[2] else None,
+                d_weight, d_bias, d_gamma2 if mask2[1] else None, d_beta2 if mask2[2] else None, None, None, None)
+
+
+def _affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``F.linear(x, weight, bias)`` for an (R, in) x, as its CPU kernel takes it."""
+    return x @ weight.t() if bias is None else torch.addmm(bias, x, weight.t())
 
 
 class _LeakyReLUSign(torch.autograd.Function):
@@ -343,6 +437,10 @@ class GrabNetRefiner(nn.Module):
             their activations: less memory for one more forward pass of Φ. The BatchNorms update
             their running statistics once, in the first pass; the outputs, the gradients and the
             statistics are those without it (``tests/test_grabnet.py``). Default False.
+        lean (bool): in training with gradients, each block's inner layer keeps only its first
+            product's output and takes the rest again in the backward pass (``ResBlock(lean=True)``):
+            an (R, H) and an (R, W) tensor less per block between the passes, for one
+            (R, H) × (H, W) product more. Default True.
 
     Shape:
         - context: (R, J, D), the pose y; the joints of both arms are ignored (masked with m); or
@@ -380,6 +478,7 @@ class GrabNetRefiner(nn.Module):
         width: int = 256,
         centre: str = "xyz",
         recompute: bool = False,
+        lean: bool = True,
     ) -> None:
         super().__init__()
         arm_index = torch.as_tensor(arm_index, dtype=torch.long)
@@ -400,8 +499,8 @@ class GrabNetRefiner(nn.Module):
         cond = num_joints * dims + markers * dims + 2 + label_dim
         in0 = bps_size + cond
         self.bps_norm = MaskedBatchNorm1d(bps_size) if bps_size > 0 else None
-        self.block1 = ResBlock(in0, width, hidden)
-        self.block2 = ResBlock(width + in0, width, hidden)
+        self.block1 = ResBlock(in0, width, hidden, lean=lean)
+        self.block2 = ResBlock(width + in0, width, hidden, lean=lean)
         self.head = nn.Linear(width, self.out_features)
         self.fold_in_eval = True
         self.recompute = bool(recompute)

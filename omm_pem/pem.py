@@ -194,6 +194,9 @@ class PoseEnsembleModule(nn.Module):
         refiner_centre (str): Φ's object-centric frame, see :class:`GrabNetRefiner`.
         refiner_recompute (bool): Φ recomputes its activations in the backward pass instead of
             keeping them (``GrabNetRefiner(recompute=True)``). Default False.
+        refiner_lean (bool): Φ's blocks keep only their first products' outputs for their inner
+            layers and take the rest again in the backward pass (``GrabNetRefiner(lean=True)``).
+            Default True.
         classifier_hidden (int): φ_c2's hidden width. Default 256.
         decoder (bool): build a Ψ MLP from the human feature g_h; without it the caller passes
             ``base_pose``. Default True.
@@ -264,6 +267,7 @@ class PoseEnsembleModule(nn.Module):
         bps_table: bool = True,
         refiner_recompute: bool = False,
         pose_table: bool = True,
+        refiner_lean: bool = True,
     ) -> None:
         super().__init__()
         if tau <= 0:
@@ -277,6 +281,7 @@ class PoseEnsembleModule(nn.Module):
         self.refiner = GrabNetRefiner(  # Φ
             num_joints, dims, markers, arm_index, bps_size, fingers,
             hidden=refiner_hidden, width=refiner_width, centre=refiner_centre, recompute=refiner_recompute,
+            lean=refiner_lean,
         )  # fmt: skip
         self.register_buffer("arm_index", torch.as_tensor(arm_index, dtype=torch.long), persistent=False)
         out = num_joints * dims + 2 * fingers

@@ -146,16 +146,17 @@ def test_config_round_trip_and_mismatched_batch():
 
 
 def test_memory_switches_give_the_same_training_step():
-    """``recompute_gru`` and ``recompute_refiner`` trade memory for time only: one training step
-    gives the same loss, gradients and BatchNorm statistics as the plain model (the Gumbel noise
-    drawn from the same seed)."""
+    """``recompute_gru``, ``recompute_refiner`` and ``lean_refiner`` trade memory for time only:
+    one training step gives the same loss, gradients and BatchNorm statistics as the plain model
+    (the Gumbel noise drawn from the same seed)."""
     cfg = tiny()
     batch = tiny_batch(cfg, B=4)
     arm_index = torch.tensor(cfg.arm_index)
     results = []
     for lean in (False, True):
         torch.manual_seed(0)
-        model = BimanualForecaster(dataclasses.replace(cfg, recompute_gru=lean, recompute_refiner=lean)).train()
+        switches = {"recompute_gru": lean, "recompute_refiner": lean, "lean_refiner": lean}
+        model = BimanualForecaster(dataclasses.replace(cfg, **switches)).train()
         torch.manual_seed(1)
         loss = ForecastLoss(arm_index)(model(batch), batch)["total"]
         loss.backward()

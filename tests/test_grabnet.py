@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import copy
 
 import pytest
@@ -103,23 +104,102 @@ def test_bad_input_names_the_argument():
         make_phi("polar")
 
 
-def test_masked_batch_norm_fused_path_matches_weighted_path():
+@pytest.mark.parametrize("momentum", [0.1, None])
+def test_masked_batch_norm_fused_path_matches_weighted_path(momentum):
     """Without row weights training takes the fused kernel; all-ones weights take the weighted
-    path; outputs, gradients and running statistics agree."""
+    path; outputs, gradients and running statistics agree (``momentum=None``: the cumulative
+    average, over two batches)."""
     torch.manual_seed(1)
-    x = torch.randn(12, 6, requires_grad=True)
-    fused, weighted = MaskedBatchNorm1d(6), MaskedBatchNorm1d(6)
-    out_f = fused(x)
-    out_w = weighted(x, torch.ones(12))
-    torch.testing.assert_close(out_f, out_w)
-    (grad_f,) = torch.autograd.grad((out_f * torch.arange(6.0)).sum(), x)
-    (grad_w,) = torch.autograd.grad((out_w * torch.arange(6.0)).sum(), x)
-    torch.testing.assert_close(grad_f, grad_w)
-    torch.testing.assert_close(fused.running_mean, weighted.running_mean)
-    torch.testing.assert_close(fused.running_var, weighted.running_var)
+    fused, weighted = MaskedBatchNorm1d(6, momentum=momentum), MaskedBatchNorm1d(6, momentum=momentum)
+    for _ in range(2):
+        x = torch.randn(12, 6, requires_grad=True)
+        out_f = fused(x)
+        out_w = weighted(x, torch.ones(12))
+        torch.testing.assert_close(out_f, out_w)
+        (grad_f,) = torch.autograd.grad((out_f * torch.arange(6.0)).sum(), x)
+        (grad_w,) = torch.autograd.grad((out_w * torch.arange(6.0)).sum(), x)
+        torch.testing.assert_close(grad_f, grad_w)
+        torch.testing.assert_close(fused.running_mean, weighted.running_mean)
+        torch.testing.assert_close(fused.running_var, weighted.running_var)
+    assert int(weighted.num_batches_tracked) == 2
+    untracked = MaskedBatchNorm1d(6, track_running_stats=False)  # batch statistics, nothing to update
+    torch.testing.assert_close(untracked(x, torch.ones(12)), out_f)
     one = MaskedBatchNorm1d(6)
     torch.testing.assert_close(one(x[:1]), one.bias.expand(1, 6))  # a single row: the bias
     assert torch.equal(one.running_mean, torch.zeros(6))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 40), st.sampled_from([torch.float32, torch.float64]), st.sampled_from([0.1, None]),
+       st.booleans(), st.booleans(), st.integers(0, 2**16))
+def test_a_lean_inner_layer_is_autograds_bit_for_bit_and_keeps_two_tensors_less(rows, dtype, momentum, affine,
+                                                                                  tracked, seed):
+    """``ResBlock(lean=True)`` keeps fc1's output alone for its inner layer and takes the activation
+    and fc2's output again in the backward pass: over two training steps the outputs, the gradients
+    of the input and of every parameter, and the running statistics equal the plain block's bit for
+    bit, and exactly an (R, hidden) and an (R, Fout) tensor fewer bytes are kept for backward."""
+    torch.manual_seed(seed)
+    hidden, out = 5, 7
+    plain = ResBlock(9, out, hidden, lean=False).to(dtype)
+    for bn in (plain.bn1, plain.bn2):
+        bn.momentum = momentum
+        if not affine:
+            bn.weight = bn.bias = None
+        if not tracked:
+            bn.track_running_stats = False
+            bn.running_mean = bn.running_var = bn.num_batches_tracked = None
+    lean = copy.deepcopy(plain)
+    lean.lean = True
+    x = torch.randn(rows, 9, dtype=dtype, requires_grad=True)
+
+    def step(block):
+        weights = {p.data_ptr() for p in block.parameters()}
+        kept = {}  # the (R, ·) tensors kept, other than the weights, by memory
+
+        def pack(t):
+            if t.data_ptr() not in weights and t.dim() == 2 and t.shape[0] == rows:
+                kept[t.data_ptr()] = tuple(t.shape)
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            y = block(x)
+        grads = torch.autograd.grad(y.square().sum(), [x, *block.parameters()])
+        return y, grads, collections.Counter(kept.values())
+
+    for _ in range(2):
+        y, grads, kept = step(plain)
+        lean_y, lean_grads, lean_kept = step(lean)
+        assert torch.equal(lean_y, y)
+        for a, b in zip(lean_grads, grads, strict=True):
+            assert torch.equal(a, b)
+        for (name, a), b in zip(lean.named_buffers(), plain.buffers(), strict=True):
+            assert torch.equal(a, b), name
+        assert kept - lean_kept == collections.Counter({(rows, hidden): 1, (rows, out): 1})
+        assert not lean_kept - kept
+
+
+def test_a_lean_block_runs_as_the_plain_one_with_row_weights_or_without_gradients():
+    """The lean inner layer serves the fused statistics in training with gradients only: with row
+    weights (the weighted statistics) a lean block keeps what the plain one keeps, and without
+    gradients, or in evaluation, it computes what the plain one computes."""
+    torch.manual_seed(3)
+    plain = ResBlock(6, 4, 3, lean=False)
+    lean = copy.deepcopy(plain)
+    lean.lean = True
+    x, weight = torch.randn(10, 6, requires_grad=True), (torch.arange(10) % 4 > 0).float()
+
+    def kept(block):
+        sizes = []
+        with torch.autograd.graph.saved_tensors_hooks(lambda t: sizes.append(t.untyped_storage().nbytes()) or t,
+                                                      lambda t: t):
+            block(x, weight)
+        return sorted(sizes)
+
+    assert kept(lean) == kept(plain)
+    with torch.no_grad():
+        assert torch.equal(lean(x), plain(x))
+    lean.eval(), plain.eval()
+    assert torch.equal(lean(x), plain(x))
 
 
 def test_resblock_column_blocks_equal_the_concatenation():

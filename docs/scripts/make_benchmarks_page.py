@@ -132,7 +132,8 @@ DEFAULT_MODEL = "the defaults: the paper's model at KIT MoCap sizes"
 
 def _settings(variant: dict) -> str:
     """A variant's settings as they are written in a config: the model's switches, the trainer's allocator."""
-    parts = [f"`{k}={variant[k]}`" for k in ("lean_gru", "recompute_gru", "recompute_refiner") if k in variant]
+    switches = ("lean_gru", "lean_refiner", "recompute_gru", "recompute_refiner")
+    parts = [f"`{k}={variant[k]}`" for k in switches if k in variant]
     if "malloc_mmap_threshold_mb" in variant:
         parts.append(f"`train.malloc_mmap_threshold_mb={variant['malloc_mmap_threshold_mb']:g}`")
     if variant.get("malloc_hugepages_tunable"):

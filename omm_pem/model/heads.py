@@ -34,7 +34,7 @@ def stage_pem(c: ForecasterConfig, feature_dim: int, displacement: bool, decoder
         refiner_width=c.refiner_width, refiner_centre=c.refiner_centre, classifier_hidden=c.head_hidden,
         decoder=decoder, decoder_hidden=c.head_hidden, displacement=displacement, tau=c.tau,
         pack_objects=c.pack_objects, bps_table=c.bps_table, pose_table=c.pose_table,
-        refiner_recompute=c.recompute_refiner,
+        refiner_recompute=c.recompute_refiner, refiner_lean=c.lean_refiner,
     )  # fmt: skip
 
 
