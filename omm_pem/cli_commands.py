@@ -76,6 +76,23 @@ def _relative_path(seq, fmt: str) -> Path:
 
 
 # -- train -------------------------------------------------------------------------------------
+def _start_again_with_hugepages(args: argparse.Namespace, command: str, wanted: bool) -> None:
+    """Where ``wanted`` (``train.malloc_hugepages``) and this process runs its own command line,
+    start it again with malloc's huge pages (:func:`omm_pem.allocator.exec_with_hugepages`; it
+    returns at once where they change nothing or are set already). The heap glibc gives back
+    between training steps and the blocks it maps on their own fault in again at every step: a
+    page fault per 4 kB, with huge pages per 2 MB."""
+    if not (wanted and getattr(args, "own_command_line", False)):
+        return
+    from .allocator import exec_with_hugepages
+
+    try:
+        exec_with_hugepages([sys.executable, *sys.orig_argv[1:]])
+    except OSError as error:
+        print(f"omm-pem {command}: could not start again with malloc's huge pages ({error}); going on without",
+              file=sys.stderr)
+
+
 def train(args: argparse.Namespace) -> int:
     from .config import apply_overrides
     from .train import train as run_training
@@ -83,16 +100,7 @@ def train(args: argparse.Namespace) -> int:
     config = resolve_config(args)
     if args.out:
         config = apply_overrides(config, [f"train.out_dir={args.out}"])
-    if config.train.malloc_hugepages and getattr(args, "own_command_line", False):
-        # the heap glibc gives back between steps and the blocks it maps on their own fault in again
-        # at every step: a page fault per 4 kB, with huge pages per 2 MB
-        from .allocator import exec_with_hugepages
-
-        try:
-            exec_with_hugepages([sys.executable, *sys.orig_argv[1:]])
-        except OSError as error:
-            print(f"omm-pem train: could not start again with malloc's huge pages ({error}); going on without",
-                  file=sys.stderr)
+    _start_again_with_hugepages(args, "train", config.train.malloc_hugepages)
     result = run_training(config, resume=args.resume, progress=not args.no_progress)
     last = result.history[-1] if result.history else {}
     print(f"trained {len(result.history)} epochs; validation loss {last.get('val/total', float('nan')):.4g}")
@@ -244,11 +252,12 @@ def bench(args: argparse.Namespace) -> int:
 # -- run ---------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
     from .config import ConfigError
-    from .pipeline import run_main_job
+    from .pipeline import main_job_config, run_main_job
 
 
     if args.config:
         raise ConfigError("--config: 'run' starts from a preset (--preset quick|tiny|paper); change it with --set")
+    _start_again_with_hugepages(args, "run", main_job_config(args.preset or "quick", args.set).train.malloc_hugepages)
     run_main_job(args.out, preset=args.preset or "quick", seed=args.seed, device=args.device,
                  resume=args.resume, overrides=args.set)
     return 0

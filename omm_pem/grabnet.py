@@ -230,7 +230,7 @@ class _LeanInnerLayer(torch.autograd.Function):
     statistics for the backward pass, and nothing of size R else:
 
     .. math::
-        u = \mathrm{BN}_1(z),\quad h = \mathrm{LeakyReLU}(u),\quad y = \mathrm{BN}_2(h W_2^	op + b_2)
+        u = \mathrm{BN}_1(z),\quad h = \mathrm{LeakyReLU}(u),\quad y = \mathrm{BN}_2(h W_2^\top + b_2)
 
     Autograd would keep h (for W₂'s gradient and the activation's) and ``h W₂ᵀ + b₂`` (for BN₂'s
     backward): an (R, hidden) and an (R, Fout) tensor. The backward pass takes both again from z,

@@ -25,12 +25,15 @@ import shlex
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-__all__ = ["run_main_job", "machine_info", "pick_window", "results_table", "ROWS"]
+if TYPE_CHECKING:
+    from .config import ExperimentConfig
+
+__all__ = ["run_main_job", "main_job_config", "machine_info", "pick_window", "results_table", "ROWS"]
 
 #: Result rows of the main job, in the paper's order.
 ROWS = ("ours", "w/o OMM+PEM", "w/ GT")
@@ -91,6 +94,19 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def main_job_config(preset: str = "quick", overrides: list[str] | tuple[str, ...] | None = ()) -> ExperimentConfig:
+    """The configuration that :func:`run_main_job` starts from: ``preset`` with ``overrides``
+    (``key=value``) applied, before its seeds, device and data folder.
+
+    Raises:
+        ConfigError: a bad preset or override.
+    """
+    from .config import apply_overrides
+    from .config import preset as preset_config
+
+    return apply_overrides(preset_config(preset), list(overrides or ()))
+
+
 def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 0, device: str = "auto", *,
                  resume: bool = False, overrides: list[str] | tuple[str, ...] = (),
                  progress: bool = True) -> Path:  # fmt: skip
@@ -110,7 +126,6 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     """
     from .checkpoint import load_checkpoint
     from .config import ConfigError, apply_overrides
-    from .config import preset as preset_config
     from .data.dataset import collate_windows, make_loader
     from .data.sources import build_datasets
     from .evaluate import evaluate, write_results
@@ -121,8 +136,7 @@ def run_main_job(out_dir: str | os.PathLike, preset: str = "quick", seed: int = 
     command = "omm-pem " + shlex.join(sys.argv[1:]) if Path(sys.argv[0]).name in ("omm-pem", "__main__.py") \
         else f"run_main_job({str(out_dir)!r}, preset={preset!r}, seed={seed}, device={device!r})"  # fmt: skip
     out = Path(out_dir)
-    base = apply_overrides(preset_config(preset), [f"data.seed={seed}", f"train.seed={seed}",
-                                                   f"train.device={device}", *overrides])  # fmt: skip
+    base = main_job_config(preset, [f"data.seed={seed}", f"train.seed={seed}", f"train.device={device}", *overrides])
     if base.data.source != "synthetic":
         raise ConfigError(f"data.source: the main job runs on the synthetic set, got {base.data.source!r}")
     earlier = [p for p in (out / "results.json", out / "ours" / "last.pt", out / "ablation" / "last.pt") if p.exists()]

@@ -137,6 +137,26 @@ def test_train_starts_again_with_huge_pages_unless_told_not_to(monkeypatch, tmp_
         assert cli.main() == 0 and calls == want
 
 
+def test_the_main_job_starts_again_with_huge_pages_unless_told_not_to(monkeypatch, tmp_path):
+    """``omm-pem run`` trains in its own process, so it asks for malloc's huge pages as ``omm-pem
+    train`` does: by default, not with ``train.malloc_hugepages=false``, and never when ``main`` is
+    called with arguments."""
+    import omm_pem.allocator
+    import omm_pem.pipeline
+
+    calls = []
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", lambda argv: calls.append("exec"))
+    monkeypatch.setattr(omm_pem.pipeline, "run_main_job", lambda out, **kw: calls.append(kw["overrides"]))
+    args = ["run", "--preset", "tiny", "--out", str(tmp_path)]
+    off = ["train.malloc_hugepages=false"]
+    for extra, want in (([], ["exec", []]), (["--set", *off], [off])):
+        calls.clear()
+        monkeypatch.setattr(sys, "argv", ["omm-pem", *args, *extra])
+        assert cli.main() == 0 and calls == want
+    calls.clear()
+    assert cli.main(args) == 0 and calls == [[]]
+
+
 def test_evaluate_writes_the_table(workspace, tmp_path, capsys):
     code, out, _ = run(capsys, "evaluate", workspace / "run" / "best.pt", "--rows", "ours", "w/ GT", "--out", tmp_path)
     assert code == 0 and "| Ours |" in out and "| w/ GT |" in out
