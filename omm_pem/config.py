@@ -105,18 +105,18 @@ class TrainConfig:
         malloc_mmap_threshold_mb (float | None): glibc only: from the start of training, malloc
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
-            for some speed. At 8 (0.83 times the speed of the defaults with huge pages on the
-            current benchmark page, docs/benchmarks.md), or at 12 with ``model.recompute_gru``,
-            batch-128 training of the default model stays under 1 GB. None (default): the
-            threshold is left to glibc.
+            for some speed. At 12 with huge pages (0.93 times the speed of the defaults with huge
+            pages on the current benchmark page, docs/benchmarks.md, and 52.7 % of the machine's
+            matrix rate), or at 16 with ``model.recompute_gru``, batch-128 training of the default
+            model stays under 1 GB. None (default): the threshold is left to glibc.
         malloc_hugepages (bool): ``omm-pem train`` starts itself again with glibc's tunable
             ``glibc.malloc.hugetlb=1`` where the kernel gives transparent huge pages only on
             request (:func:`omm_pem.allocator.exec_with_hugepages`): malloc's memory then faults
             in 2 MB at a time instead of 4 kB. glibc returns part of its heap to the system between
             training steps and the next step faults it in again; the blocks mapped on their own
-            (``malloc_mmap_threshold_mb``) fault in at every step. In two runs of the benchmark's
-            fresh processes it gave the defaults 1.09 and 1.14 times their speed, at resident peaks
-            35 and 2 MB higher, and the allocator settings 1.05 to 1.45 times. A
+            (``malloc_mmap_threshold_mb``) fault in at every step. In three runs of the benchmark's
+            fresh processes it gave the defaults 1.07 to 1.14 times their speed, at resident peaks
+            2 to 35 MB higher, and the allocator settings 1.05 to 1.45 times. A
             ``GLIBC_TUNABLES`` that sets the tunable already is left as it is. Default True;
             ``train()`` called from Python never starts a process again.
     """
