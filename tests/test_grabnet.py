@@ -23,6 +23,18 @@ def make_phi(centre="xyz", seed=0, **kw):
     return GrabNetRefiner(53, 3, 4, SKEL.arm_index, bps_size=8, fingers=19, hidden=16, width=16, centre=centre, **kw)
 
 
+def assert_the_same_step(module, reference, result, expected):
+    """A training step of ``module`` gave what ``reference``'s gave, bit for bit: the output and
+    every gradient (``result`` and ``expected``: (output, gradients)), and the two modules' buffers
+    (the BatchNorms' running statistics) after it."""
+    (out, grads), (want, want_grads) = result, expected
+    assert torch.equal(out, want)
+    for a, b in zip(grads, want_grads, strict=True):
+        assert torch.equal(a, b)
+    for (name, a), b in zip(module.named_buffers(), reference.buffers(), strict=True):
+        assert torch.equal(a, b), name
+
+
 def inputs(R=6, seed=0):
     g = torch.Generator().manual_seed(seed)
     return (torch.randn(R, 53, 3, generator=g) * 30, torch.randn(R, 4, 3, generator=g) * 10 + 40,
@@ -169,11 +181,7 @@ def test_a_lean_inner_layer_is_autograds_bit_for_bit_and_keeps_two_tensors_less(
     for _ in range(2):
         y, grads, kept = step(plain)
         lean_y, lean_grads, lean_kept = step(lean)
-        assert torch.equal(lean_y, y)
-        for a, b in zip(lean_grads, grads, strict=True):
-            assert torch.equal(a, b)
-        for (name, a), b in zip(lean.named_buffers(), plain.buffers(), strict=True):
-            assert torch.equal(a, b), name
+        assert_the_same_step(lean, plain, (lean_y, lean_grads), (y, grads))
         assert kept - lean_kept == collections.Counter({(rows, hidden): 1, (rows, out): 1})
         assert not lean_kept - kept
 
@@ -525,11 +533,7 @@ def test_recompute_gives_the_same_outputs_gradients_and_statistics_and_keeps_les
     for _ in range(2):  # the second step starts from statistics that the first updated
         out, grads, kept = run(plain)
         lean_out, lean_grads, lean_kept = run(lean)
-        assert torch.equal(lean_out, out)
-        for a, b in zip(lean_grads, grads, strict=True):
-            assert torch.equal(a, b)
-        for (name, a), b in zip(lean.named_buffers(), plain.buffers(), strict=True):
-            assert torch.equal(a, b), name
+        assert_the_same_step(lean, plain, (lean_out, lean_grads), (out, grads))
         assert lean_kept < kept / 2
     assert int(lean.block1.bn1.num_batches_tracked) == 2
     # in evaluation, and without gradients in training, nothing is recomputed: the same function
