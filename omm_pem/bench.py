@@ -764,10 +764,10 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         variants = {"low_memory_variant": low} if has_low else {"recompute_variant": both}
     else:
         # nn.GRU through autograd, the plain path the lean graph GRUs replace on a CPU
-        plain_gru = {"plain_gru_variant": {"lean_gru": False}} if dev.type == "cpu" else {}
+        plain = {"plain_gru_variant": {"lean_gru": False}} if dev.type == "cpu" else {}
         # Φ's blocks keeping their inner layers' activations, the plain path the lean blocks replace
-        plain_gru["plain_refiner_variant"] = {"lean_refiner": False}
-        variants = {**plain_gru, "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
+        plain["plain_refiner_variant"] = {"lean_refiner": False}
+        variants = {**plain, "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
                     "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
         if has_low:
             variants["allocator_variant"] = {"malloc_mmap_threshold_mb": ALLOCATOR_MMAP_THRESHOLD_MB}

@@ -257,9 +257,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.config:
         raise ConfigError("--config: 'run' starts from a preset (--preset quick|tiny|paper); change it with --set")
-    _start_again_with_hugepages(args, "run", main_job_config(args.preset or "quick", args.set).train.malloc_hugepages)
-    run_main_job(args.out, preset=args.preset or "quick", seed=args.seed, device=args.device,
-                 resume=args.resume, overrides=args.set)
+    preset = args.preset or "quick"
+    _start_again_with_hugepages(args, "run", main_job_config(preset, args.set).train.malloc_hugepages)
+    run_main_job(args.out, preset=preset, seed=args.seed, device=args.device, resume=args.resume, overrides=args.set)
     return 0
 
 

@@ -122,12 +122,10 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
         var = ((x - mean) ** 2 * w).sum(0) / safe_n
         if not self._frozen and self.track_running_stats:
             with torch.no_grad():
-                factor = 1.0 / float(self.num_batches_tracked + 1) if self.momentum is None else self.momentum
-                momentum = factor * (n > 1).to(x.dtype)  # the cumulative average where momentum is None
+                momentum = self._count_batch() * (n > 1).to(x.dtype)
                 unbiased = var * n / (n - 1).clamp_min(1.0)
                 self.running_mean.lerp_(mean.detach(), momentum)
                 self.running_var.lerp_(unbiased.detach(), momentum)
-                self.num_batches_tracked.add_(1)
         out = (x - mean) * torch.rsqrt(var + self.eps)
         return out * self.weight + self.bias if self.affine else out
 
@@ -141,9 +139,13 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
             return None, None, 0.0
         if self._frozen:
             return self.running_mean.clone(), self.running_var.clone(), 0.0
+        return self.running_mean, self.running_var, self._count_batch()
+
+    def _count_batch(self) -> float:
+        """Count a training batch; return the momentum of its update, as ``nn.BatchNorm1d`` takes
+        it (``momentum=None``: the cumulative average, one over the batches counted)."""
         self.num_batches_tracked.add_(1)
-        momentum = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
-        return self.running_mean, self.running_var, momentum
+        return 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
 
 
 @contextlib.contextmanager

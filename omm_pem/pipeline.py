@@ -95,8 +95,8 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def main_job_config(preset: str = "quick", overrides: list[str] | tuple[str, ...] | None = ()) -> ExperimentConfig:
-    """The configuration that :func:`run_main_job` starts from: ``preset`` with ``overrides``
-    (``key=value``) applied, before its seeds, device and data folder.
+    """``preset`` with ``overrides`` (``key=value``) applied: the configuration of the main job,
+    to which :func:`run_main_job` adds its seeds and device as overrides, and then its data folder.
 
     Raises:
         ConfigError: a bad preset or override.
