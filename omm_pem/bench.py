@@ -15,7 +15,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   (:func:`stream_rate`, measured in the same run): a lower bound on the forecast's time;
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
   ``--quick``), and after the first, in fresh processes, those of every setting in turn
-  (:func:`train_memory_in_turn`; CPU: peak resident set size of that
+  (:func:`train_memory_in_turn`), and for the defaults and the settings under 1 GB over
+  :data:`LONG_PEAK_STEPS` steps in one more process each (:func:`train_memory_long_run`; not with
+  ``--quick``) (CPU: peak resident set size of that
   process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
   (:func:`train_memory`: what was allocated, before the allocator's kept pages), also, on a CPU,
   with ``nn.GRU`` in place of the lean graph GRUs (``lean_gru=False``), with Φ's blocks keeping
@@ -446,6 +448,14 @@ PEAK_STEPS = 12
 #: are the medians over them.
 PEAK_RUNS = 3
 
+#: Training steps of the one longer process that the defaults and the settings under 1 GB get
+#: besides (:func:`train_memory_long_run`; not with ``--quick``): the peak of :data:`PEAK_STEPS`
+#: steps is a lower bound of what a training run reaches.
+LONG_PEAK_STEPS = 40
+
+#: The settings that :func:`run_benchmark` runs for :data:`LONG_PEAK_STEPS` steps too.
+LONG_RUN_SETTINGS = ("defaults", "allocator_variant", "recompute_gru_allocator_variant")
+
 #: The benchmark's low-memory setting (``low_memory_variant``): both memory switches, and glibc's
 #: malloc mapping every block of at least this many MB on its own (``train.malloc_mmap_threshold_mb``).
 LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
@@ -526,6 +536,32 @@ def train_memory_in_turn(batch_size: int, device: torch.device, settings: dict[s
             **_peak_summary([marks] + [m for m, _, _ in others]), "train_b128_live_peak_mb": live,
             "train_b128_fresh_process_samples_per_s": batch_size / statistics.median(step_s) if step_s else None,
             "malloc_hugepages_tunable": None if env is None else env["GLIBC_TUNABLES"]}
+    return results
+
+
+def train_memory_long_run(batch_size: int, device: torch.device, settings: dict[str, dict[str, Any]],
+                          steps: int = LONG_PEAK_STEPS) -> dict[str, dict[str, Any]]:
+    """One fresh process per setting, in turn, of ``steps`` training steps: how far the peak of a
+    longer run climbs above that of :func:`train_memory_in_turn`'s shorter ones.
+
+    Args:
+        settings (dict): name -> :func:`train_memory`'s keyword arguments.
+
+    Returns:
+        dict: name -> ``train_b128_long_run_peak_mb`` (the process's largest high-water mark),
+        ``train_b128_long_run_marks`` (the mark after each step), ``train_b128_long_run_last_rise_step``
+        (the step, counted from 1, after which the mark last rose by more than 1 MB) and
+        ``train_b128_long_run_steps``.
+    """
+    results = {}
+    for name, setting in settings.items():
+        setting = dict(setting)
+        threshold = setting.pop("malloc_mmap_threshold_mb", None)
+        env = _allocator_env(threshold, setting.pop("malloc_hugepages", None))
+        marks, _, _ = _train_memory_once(batch_size, device, steps, False, threshold, env, **setting)
+        rises = [i + 1 for i in range(len(marks)) if i == 0 or marks[i] > marks[i - 1] + 1.0]
+        results[name] = {"train_b128_long_run_peak_mb": max(marks), "train_b128_long_run_marks": marks,
+                         "train_b128_long_run_last_rise_step": rises[-1], "train_b128_long_run_steps": steps}
     return results
 
 
@@ -781,6 +817,11 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     # the defaults' fresh processes and every variant's in turn, so that their speeds compare
     memory = train_memory_in_turn(128, dev, {"defaults": model, **{k: {**model, **v} for k, v in variants.items()}},
                                   runs=runs, steps=steps)
+    if not quick:  # a longer run of the defaults and of the settings under 1 GB
+        longer = {name: {**model, **({} if name == "defaults" else variants[name])}
+                  for name in LONG_RUN_SETTINGS if name == "defaults" or name in variants}
+        for name, extra in train_memory_long_run(128, dev, longer).items():
+            memory[name].update(extra)
     result.update(memory["defaults"])
     for key, switches in variants.items():
         result[key] = {**switches, **memory[key]}
@@ -864,6 +905,8 @@ def format_report(result: dict[str, Any]) -> str:
                  f"{result.get('train_b128_peak_steps', 1)} steps, {result['train_b128_first_step_peak_mb']:.0f} MB "
                  f"after the first (median of {len(runs)} processes: "
                  f"{', '.join(f'{max(r):.0f}' for r in runs)})")
+    if result.get("train_b128_long_run_peak_mb") is not None:
+        lines.append(_long_run_line(result))
     if result.get("train_b128_live_peak_mb") is not None:
         lines.append(f"live peak (held by tensors and torch, before the allocator's kept pages), train b128: "
                      f"{result['train_b128_live_peak_mb']:.0f} MB")
@@ -883,6 +926,8 @@ def format_report(result: dict[str, Any]) -> str:
         lines.append(f"with {switches}: train b128 {speed}peak memory {variant['train_b128_peak_mb']:.0f} MB "
                      f"({variant['train_b128_first_step_peak_mb']:.0f} MB after the first step"
                      + (f", live peak {live:.0f} MB)" if live is not None else ")"))
+        if variant.get("train_b128_long_run_peak_mb") is not None:
+            lines.append("  " + _long_run_line(variant))
     for name, v in result["fast_paths"].items():
         lines.append(f"fast path {name}: {v['fast_s'] * 1e3:.1f} ms vs {v['plain_s'] * 1e3:.1f} ms plain "
                      f"({v['speedup']:.2f}x)")
@@ -893,6 +938,13 @@ def format_report(result: dict[str, Any]) -> str:
     start, end = ([round(x, 2) for x in result[k]] for k in ("load_average_start", "load_average_end"))
     lines.append(f"load average (1, 5, 15 min): start {start}, end {end}; wall time: {result['wall_s']:.0f} s")
     return "\n".join(lines)
+
+
+def _long_run_line(part: dict[str, Any]) -> str:
+    """The report's line on a setting's longer process."""
+    return (f"over {part['train_b128_long_run_steps']} steps in one process: peak memory "
+            f"{part['train_b128_long_run_peak_mb']:.0f} MB, last rising after step "
+            f"{part['train_b128_long_run_last_rise_step']}")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

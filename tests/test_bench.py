@@ -111,6 +111,30 @@ def test_the_settings_fresh_processes_run_in_turn(monkeypatch):
     assert out["b"]["train_b128_fresh_process_samples_per_s"] == 32.0
 
 
+def test_the_longer_runs_report_their_peak_and_when_it_last_rose(monkeypatch):
+    """One unwatched process per setting, with the setting's own allocator threshold, and the step
+    after which the high-water mark last rose by more than 1 MB."""
+    import torch
+
+    calls = []
+    marks = {"a": [500.0, 600.0, 600.5, 640.0, 640.0], "b": [700.0, 700.0, 700.0, 700.0, 700.0]}
+
+    def once(batch_size, device, steps, watch, threshold, env, **config):
+        calls.append((config["tag"], steps, watch, threshold))
+        return marks[config["tag"]], None, [1.0] * steps
+
+    monkeypatch.setattr(bench, "_train_memory_once", once)
+    out = bench.train_memory_long_run(8, torch.device("cpu"), {"a": {"tag": "a"},
+                                                               "b": {"tag": "b", "malloc_mmap_threshold_mb": 12}},
+                                      steps=5)  # fmt: skip
+    assert calls == [("a", 5, False, None), ("b", 5, False, 12)]
+    assert out["a"]["train_b128_long_run_peak_mb"] == 640.0 and out["a"]["train_b128_long_run_last_rise_step"] == 4
+    assert out["b"]["train_b128_long_run_last_rise_step"] == 1 and out["b"]["train_b128_long_run_steps"] == 5
+    assert out["a"]["train_b128_long_run_marks"] == marks["a"]
+    line = bench._long_run_line(out["a"])
+    assert "over 5 steps" in line and "640 MB" in line and "after step 4" in line
+
+
 def test_recomputed_work_counts_once_in_the_useful_flops():
     import torch
 
@@ -168,6 +192,16 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     assert lean_row in text
     rows = page.targets(result)
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
+    # a longer process that climbs past 1 GB fails the memory target however low the shorter ones stayed
+    longer = {**result, "train_b128_peak_mb": 900.0, "train_b128_long_run_peak_mb": 1030.0,
+              "train_b128_long_run_steps": 40, "train_b128_long_run_last_rise_step": 33}
+    memory_row = page.targets(longer)[3]
+    assert memory_row[1].startswith("900 MB (1030 MB over 40 steps)") and memory_row[3] is False
+    assert page.targets({**longer, "train_b128_long_run_peak_mb": 990.0})[3][3] is True
+    defaults_row = next(line for line in page.render_page(longer).splitlines() if line.startswith("| defaults |"))
+    assert defaults_row.endswith("| 1030 MB over 40 steps, last rising after step 33 |")
+    quick_row = next(line for line in text.splitlines() if line.startswith("| defaults |"))
+    assert quick_row.endswith("|  |")  # --quick runs no longer process: the cell stays empty
     assert f"{result['infer_b1_ms']:.1f} ms" in text and "compiled" not in rows[0][1]  # --quick: not compiled
     compiled = {**result, "infer_b1_compiled_ms": 2.0, "infer_b1_compiled_eager_ms": 6.0, "infer_b1_compile_s": 90.0,
                 "infer_b1_compiled_per_step_ms": 3.0, "infer_b1_compile_per_step_s": 30.0,

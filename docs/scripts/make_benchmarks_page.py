@@ -61,7 +61,7 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     b1_text = f"{b1:.1f} ms" if compiled is None else f"{b1:.1f} ms eager, {compiled:.1f} ms compiled"
     low, mid = b.get("low_memory_variant"), b.get("recompute_gru_allocator_variant")
     alone = b.get("allocator_variant")
-    settings = [f"{v['train_b128_peak_mb']:.0f} MB {name}" for name, v in
+    settings = [f"{_peak_text(v)} {name}" for name, v in
                 (("with the allocator setting alone", alone), ("with `recompute_gru` and the allocator setting", mid),
                  ("with the low-memory setting", low)) if v]
     low_text = "" if not settings else f" ({'; '.join(settings)}: below)"
@@ -74,11 +74,33 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
         ("plain heads (the release's work), batch 128: at least 3x the authors' samples/s",
          f"{plain:.1f} samples/s ({plain / authors:.2f}x)", f"authors: {authors:.0f} samples/s",
          plain >= 3 * authors),
-        ("peak memory of batch-128 training: at most 1 GB", f"{b['train_b128_peak_mb']:.0f} MB" + low_text,
-         f"authors: about {AUTHORS['train_b128_peak_mb']:.0f} MB", b["train_b128_peak_mb"] <= 1024),
+        ("peak memory of batch-128 training: at most 1 GB", _peak_text(b) + low_text,
+         f"authors: about {AUTHORS['train_b128_peak_mb']:.0f} MB", _highest_peak(b) <= 1024),
         ("MMM parsing at least 2x a plain ElementTree parse", f"{mmm:.1f} against {tree:.1f} MB/s "
          f"({mmm / tree:.1f}x)", "", mmm >= 2 * tree),
     ]  # fmt: skip
+
+
+def _highest_peak(v: dict) -> float:
+    """A setting's resident peak: the median over its fresh processes, or its longer process's where
+    that went higher."""
+    return max(v["train_b128_peak_mb"], v.get("train_b128_long_run_peak_mb") or 0.0)
+
+
+def _peak_text(v: dict) -> str:
+    """The median peak, and the longer process's where there is one."""
+    text = f"{v['train_b128_peak_mb']:.0f} MB"
+    if v.get("train_b128_long_run_peak_mb") is not None:
+        text += f" ({v['train_b128_long_run_peak_mb']:.0f} MB over {v['train_b128_long_run_steps']} steps)"
+    return text
+
+
+def _long_run_cell(v: dict) -> str:
+    """The memory table's cell for a setting's longer process, empty without one."""
+    if v.get("train_b128_long_run_peak_mb") is None:
+        return ""
+    return (f"{v['train_b128_long_run_peak_mb']:.0f} MB over {v['train_b128_long_run_steps']} steps, last rising "
+            f"after step {v['train_b128_long_run_last_rise_step']}")
 
 
 def _rounding(diff: float) -> str:
@@ -202,8 +224,16 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "tunable alone: the defaults as `omm-pem train` runs them). The rows without it, the first "
               "included, ran without huge pages, in this process and in their fresh ones.",
               "",
+              "",
+              "The defaults and the settings under 1 GB also ran once for longer, in one more fresh process "
+              "each: their column gives that process's peak and the step after which its high-water mark "
+              "last rose (by more than 1 MB). The peak keeps rising for tens of steps as the heap fragments, "
+              "so the shorter processes' peak is a lower bound of a training run's; a target counts as met "
+              "only where the longer run stays under it too.",
+              "",
               "| configuration | samples/s | fraction of the matmul rate | resident peak | after the first step "
-              "| live peak | samples/s in the fresh processes |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+              "| live peak | samples/s in the fresh processes | longer run |",
+              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     configs = [("defaults", b)] + [(_settings(b[key]), b[key]) for key in MEMORY_VARIANTS if key in b]
     for name, v in configs:
         fraction, speed = v.get("train_b128_flop_fraction"), v.get("train_b128_samples_per_s")
@@ -213,7 +243,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
                      f"({', '.join(f'{max(r):.0f}' for r in v.get('train_b128_peak_mb_runs', []))}) | "
                      f"{v.get('train_b128_first_step_peak_mb', v['train_b128_peak_mb']):.0f} MB | "
                      f"{'' if live is None else f'{live:.0f} MB'} | "
-                     f"{'' if fresh is None else f'{fresh:.1f}'} |")  # fmt: skip
+                     f"{'' if fresh is None else f'{fresh:.1f}'} | {_long_run_cell(v)} |")  # fmt: skip
     lines += ["", "## Inference", "", "| batch | time | samples/s | MFLOP/sample |", "|---|---|---|---|",
               f"| 1 | {b['infer_b1_ms']:.1f} ms | {1e3 / b['infer_b1_ms']:.1f} | |",
               f"| 128 | {128 / b['infer_b128_samples_per_s'] * 1e3:.0f} ms | {b['infer_b128_samples_per_s']:.0f} | "
