@@ -105,10 +105,11 @@ class TrainConfig:
         malloc_mmap_threshold_mb (float | None): glibc only: from the start of training, malloc
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
-            for some speed. At 12 with huge pages (0.93 times the speed of the defaults with huge
-            pages on the current benchmark page, docs/benchmarks.md, and 52.7 % of the machine's
-            matrix rate), or at 16 with ``model.recompute_gru``, batch-128 training of the default
-            model stays under 1 GB. None (default): the threshold is left to glibc.
+            for some speed (the kernel hands out the mapped blocks' pages afresh at every step).
+            At 12 with huge pages, batch-128 training of the default model peaks near 1 GB on the
+            benchmark's 2-core machine (mostly just under it), and at 16 with
+            ``model.recompute_gru`` about 100 MB lower; the FAQ gives the measured peaks and
+            speeds. None (default): the threshold is left to glibc.
         malloc_hugepages (bool): ``omm-pem train`` starts itself again with glibc's tunable
             ``glibc.malloc.hugetlb=1`` where the kernel gives transparent huge pages only on
             request (:func:`omm_pem.allocator.exec_with_hugepages`): malloc's memory then faults

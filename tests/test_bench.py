@@ -196,7 +196,7 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
     longer = {**result, "train_b128_peak_mb": 900.0, "train_b128_long_run_peak_mb": 1030.0,
               "train_b128_long_run_steps": 40, "train_b128_long_run_last_rise_step": 33}
     memory_row = page.targets(longer)[3]
-    assert memory_row[1].startswith("900 MB (1030 MB over 40 steps)") and memory_row[3] is False
+    assert memory_row[1].startswith("900 MB, 1030 MB over 40 steps (") and memory_row[3] is False
     assert page.targets({**longer, "train_b128_long_run_peak_mb": 990.0})[3][3] is True
     defaults_row = next(line for line in page.render_page(longer).splitlines() if line.startswith("| defaults |"))
     assert defaults_row.endswith("| 1030 MB over 40 steps, last rising after step 33 |")

@@ -91,7 +91,7 @@ def _peak_text(v: dict) -> str:
     """The median peak, and the longer process's where there is one."""
     text = f"{v['train_b128_peak_mb']:.0f} MB"
     if v.get("train_b128_long_run_peak_mb") is not None:
-        text += f" ({v['train_b128_long_run_peak_mb']:.0f} MB over {v['train_b128_long_run_steps']} steps)"
+        text += f", {v['train_b128_long_run_peak_mb']:.0f} MB over {v['train_b128_long_run_steps']} steps"
     return text
 
 
