@@ -16,9 +16,9 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 - peak memory of batch-128 training over :data:`PEAK_STEPS` optimiser steps (3 with
   ``--quick``), and after the first, in fresh processes, those of every setting in turn
   (:func:`train_memory_in_turn`), and for the defaults and the settings under 1 GB over
-  :data:`LONG_PEAK_STEPS` steps in one more process each (:func:`train_memory_long_run`; not with
-  ``--quick``) (CPU: peak resident set size of that
-  process, torch included; CUDA: ``torch.cuda.max_memory_allocated``), beside the live peak
+  :data:`LONG_PEAK_STEPS` steps in one more process each (:func:`train_memory_long_run`, not with
+  ``--quick``); the peak is, on a CPU, the peak resident set size of that
+  process, torch included, and on CUDA ``torch.cuda.max_memory_allocated``; beside it the live peak
   (:func:`train_memory`: what was allocated, before the allocator's kept pages), also, on a CPU,
   with ``nn.GRU`` in place of the lean graph GRUs (``lean_gru=False``), with Φ's blocks keeping
   their inner layers' activations (``lean_refiner=False``), with the

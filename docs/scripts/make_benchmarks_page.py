@@ -224,7 +224,6 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "tunable alone: the defaults as `omm-pem train` runs them). The rows without it, the first "
               "included, ran without huge pages, in this process and in their fresh ones.",
               "",
-              "",
               "The defaults and the settings under 1 GB also ran once for longer, in one more fresh process "
               "each: their column gives that process's peak and the step after which its high-water mark "
               "last rose (by more than 1 MB). The peak keeps rising for tens of steps as the heap fragments, "
