@@ -518,12 +518,7 @@ def train_memory_in_turn(batch_size: int, device: torch.device, settings: dict[s
     Returns:
         dict: name -> :func:`train_memory`'s result for that setting.
     """
-    plans = {}
-    for name, setting in settings.items():
-        setting = dict(setting)
-        threshold = setting.pop("malloc_mmap_threshold_mb", None)
-        env = _allocator_env(threshold, setting.pop("malloc_hugepages", None))
-        plans[name] = (threshold, env, setting)
+    plans = {name: _memory_plan(setting) for name, setting in settings.items()}
     measured: dict[str, list] = {name: [] for name in settings}
     for round_ in range(runs):
         for name, (threshold, env, setting) in plans.items():
@@ -555,14 +550,20 @@ def train_memory_long_run(batch_size: int, device: torch.device, settings: dict[
     """
     results = {}
     for name, setting in settings.items():
-        setting = dict(setting)
-        threshold = setting.pop("malloc_mmap_threshold_mb", None)
-        env = _allocator_env(threshold, setting.pop("malloc_hugepages", None))
-        marks, _, _ = _train_memory_once(batch_size, device, steps, False, threshold, env, **setting)
+        threshold, env, config = _memory_plan(setting)
+        marks, _, _ = _train_memory_once(batch_size, device, steps, False, threshold, env, **config)
         rises = [i + 1 for i in range(len(marks)) if i == 0 or marks[i] > marks[i - 1] + 1.0]
         results[name] = {"train_b128_long_run_peak_mb": max(marks), "train_b128_long_run_marks": marks,
                          "train_b128_long_run_last_rise_step": rises[-1], "train_b128_long_run_steps": steps}
     return results
+
+
+def _memory_plan(setting: dict[str, Any]) -> tuple[float | None, dict[str, str] | None, dict[str, Any]]:
+    """A memory measurement's setting split into its allocator threshold, its processes'
+    environment (:func:`_allocator_env`) and the model's switches."""
+    config = dict(setting)
+    threshold = config.pop("malloc_mmap_threshold_mb", None)
+    return threshold, _allocator_env(threshold, config.pop("malloc_hugepages", None)), config
 
 
 def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool | None) -> dict[str, str] | None:
@@ -815,11 +816,10 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
             # glibc returned them to the system between steps, come 2 MB at a time
             variants["hugepages_variant"] = {"malloc_hugepages": True}
     # the defaults' fresh processes and every variant's in turn, so that their speeds compare
-    memory = train_memory_in_turn(128, dev, {"defaults": model, **{k: {**model, **v} for k, v in variants.items()}},
-                                  runs=runs, steps=steps)
+    settings = {"defaults": model, **{k: {**model, **v} for k, v in variants.items()}}
+    memory = train_memory_in_turn(128, dev, settings, runs=runs, steps=steps)
     if not quick:  # a longer run of the defaults and of the settings under 1 GB
-        longer = {name: {**model, **({} if name == "defaults" else variants[name])}
-                  for name in LONG_RUN_SETTINGS if name == "defaults" or name in variants}
+        longer = {name: settings[name] for name in LONG_RUN_SETTINGS if name in settings}
         for name, extra in train_memory_long_run(128, dev, longer).items():
             memory[name].update(extra)
     result.update(memory["defaults"])

@@ -87,20 +87,23 @@ def _highest_peak(v: dict) -> float:
     return max(v["train_b128_peak_mb"], v.get("train_b128_long_run_peak_mb") or 0.0)
 
 
+def _long_run_text(v: dict) -> str | None:
+    """The longer process's peak, e.g. "999 MB over 40 steps"; None without one."""
+    if v.get("train_b128_long_run_peak_mb") is None:
+        return None
+    return f"{v['train_b128_long_run_peak_mb']:.0f} MB over {v['train_b128_long_run_steps']} steps"
+
+
 def _peak_text(v: dict) -> str:
     """The median peak, and the longer process's where there is one."""
-    text = f"{v['train_b128_peak_mb']:.0f} MB"
-    if v.get("train_b128_long_run_peak_mb") is not None:
-        text += f", {v['train_b128_long_run_peak_mb']:.0f} MB over {v['train_b128_long_run_steps']} steps"
-    return text
+    longer = _long_run_text(v)
+    return f"{v['train_b128_peak_mb']:.0f} MB" + ("" if longer is None else f", {longer}")
 
 
 def _long_run_cell(v: dict) -> str:
     """The memory table's cell for a setting's longer process, empty without one."""
-    if v.get("train_b128_long_run_peak_mb") is None:
-        return ""
-    return (f"{v['train_b128_long_run_peak_mb']:.0f} MB over {v['train_b128_long_run_steps']} steps, last rising "
-            f"after step {v['train_b128_long_run_last_rise_step']}")
+    longer = _long_run_text(v)
+    return "" if longer is None else f"{longer}, last rising after step {v['train_b128_long_run_last_rise_step']}"
 
 
 def _rounding(diff: float) -> str:
