@@ -24,8 +24,8 @@ With transparent huge pages (THP) it maps 2 MB at a time. Where the kernel gives
 memory that asks (``/sys/kernel/mm/transparent_hugepage/enabled`` reads ``madvise``, the common
 default), glibc 2.35 and later asks for them when started with the tunable
 ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``. A tunable is read once, when the process starts, so
-:func:`exec_with_hugepages` starts the process again with it: ``omm-pem train`` and ``omm-pem
-run`` do so unless ``train.malloc_hugepages`` is false. It helps without the threshold too: glibc
+:func:`exec_with_hugepages` starts the process again with it: ``omm-pem train``, ``omm-pem run``
+and ``omm-pem bench`` do so unless ``train.malloc_hugepages`` is false. It helps without the threshold too: glibc
 gives part of its heap back to the system between training steps, and the next step faults it in
 again (the defaults ran 1.07 to 1.14 times as fast with it in three runs of the benchmark's fresh
 processes, at resident peaks 2 to 35 MB higher). Where THP is ``always`` every mapping gets them
@@ -45,7 +45,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 __all__ = ["map_large_blocks", "glibc_malloc", "valid_threshold_mb", "MAX_MMAP_THRESHOLD_MB", "hugepage_mode",
-           "hugepage_tunables", "exec_with_hugepages", "HUGEPAGE_TUNABLE"]
+           "hugepages_on_request", "hugepage_setting", "hugepage_tunables", "exec_with_hugepages",
+           "HUGEPAGE_TUNABLE"]
 
 #: glibc's largest mmap threshold on 64-bit systems (``DEFAULT_MMAP_THRESHOLD_MAX``, 32 MiB).
 MAX_MMAP_THRESHOLD_MB = 32.0
@@ -99,27 +100,45 @@ def hugepage_mode(path: Path = _THP_ENABLED) -> str | None:
     return text[start + 1 : end] if 0 <= start < end else None
 
 
+def hugepages_on_request(mode: str | None = None) -> bool:
+    """Whether the tunable decides if malloc gets transparent huge pages: the C library is glibc
+    2.35 or later and the kernel's mode (``mode``, default :func:`hugepage_mode`) is ``"madvise"``
+    (``"always"`` gives them without asking, ``"never"`` not at all)."""
+    libc = _glibc()
+    mode = hugepage_mode() if mode is None else mode
+    return libc is not None and mode == "madvise" and _glibc_version(libc) >= (2, 35)
+
+
+def hugepage_setting(environ: Mapping[str, str] | None = None) -> bool | None:
+    """What ``environ``'s (default ``os.environ``) ``GLIBC_TUNABLES`` sets ``glibc.malloc.hugetlb``
+    to: True for a value other than 0, False for 0, None where it does not set it."""
+    environ = os.environ if environ is None else environ
+    values = [item.split("=", 1)[1] for item in environ.get("GLIBC_TUNABLES", "").split(":")
+              if item.split("=", 1)[0] == HUGEPAGE_TUNABLE and "=" in item]
+    return None if not values else values[-1].strip() != "0"
+
+
 def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None = None,
-                      on: bool = True) -> str | None:
+                      on: bool = True, replace: bool = False) -> str | None:
     """The ``GLIBC_TUNABLES`` value that adds ``glibc.malloc.hugetlb=1`` to ``environ``'s, where that
     would give this process's malloc transparent huge pages it does not have; else None. With
     ``on=False``, where it would, the value that adds ``glibc.malloc.hugetlb=0`` instead (the same
     process without them, for a comparison).
 
-    None where the C library is not glibc 2.35 or later, where the kernel's mode (``mode``, default
-    :func:`hugepage_mode`) is not ``"madvise"`` (``"always"`` gives them without asking, ``"never"``
-    not at all), or where ``environ`` (default ``os.environ``) already sets the tunable, to any
-    value: the user's choice stands.
+    None where the tunable decides nothing (:func:`hugepages_on_request` with ``mode``), or where
+    ``environ`` (default ``os.environ``) already sets the tunable, to any value: the user's choice
+    stands. With ``replace``, such a setting is replaced by ``on``'s instead (None where it already
+    is ``on``'s): for a measurement that compares both.
     """
     environ = os.environ if environ is None else environ
-    mode = hugepage_mode() if mode is None else mode
-    libc = _glibc()
-    if libc is None or mode != "madvise" or _glibc_version(libc) < (2, 35):
+    if not hugepages_on_request(mode):
         return None
     current = environ.get("GLIBC_TUNABLES", "")
-    if any(item.split("=", 1)[0] == HUGEPAGE_TUNABLE for item in current.split(":")):
+    setting = hugepage_setting(environ)
+    if setting is not None and (not replace or setting == on):
         return None
-    return ":".join(filter(None, (current, f"{HUGEPAGE_TUNABLE}={int(on)}")))
+    others = [item for item in current.split(":") if item and item.split("=", 1)[0] != HUGEPAGE_TUNABLE]
+    return ":".join([*others, f"{HUGEPAGE_TUNABLE}={int(on)}"])
 
 
 def exec_with_hugepages(argv: Sequence[str]) -> None:

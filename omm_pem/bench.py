@@ -26,7 +26,8 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   with the low-memory setting: both switches and ``train.malloc_mmap_threshold_mb`` =
   :data:`LOW_MEMORY_MMAP_THRESHOLD_MB`, timed in its own processes, which get malloc's huge pages
   as ``omm-pem train`` would (:func:`omm_pem.allocator.hugepage_tunables`), and, where those
-  change anything, the same setting without them, and the defaults with them alone; also the
+  change anything, the same setting without them, and the defaults the other way round from
+  this process (without huge pages where it has them, with them where it has not); also the
   defaults with a threshold of :data:`ALLOCATOR_MMAP_THRESHOLD_MB` alone, and ``recompute_gru``
   alone with a threshold of :data:`RECOMPUTE_GRU_MMAP_THRESHOLD_MB` (with ``--quick``: the
   low-memory setting alone, memory only);
@@ -39,6 +40,12 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
 
 Every time is the median of repeated runs after warm-up; the thread count is stated. CUDA timings
 synchronise the device around each measured region.
+
+``omm-pem bench`` runs in a process like the one ``omm-pem train`` trains in: it starts itself
+again with malloc's huge pages where they change anything, unless ``train.malloc_hugepages`` is
+false (``--set``) or ``GLIBC_TUNABLES`` sets the tunable already; the result's ``malloc_hugepages``
+says what this process had (None: not asked for either way). :func:`run_benchmark` called from
+Python measures the process it is called in.
 """
 
 from __future__ import annotations
@@ -569,14 +576,17 @@ def _memory_plan(setting: dict[str, Any]) -> tuple[float | None, dict[str, str] 
 def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool | None) -> dict[str, str] | None:
     """The environment of a memory measurement's processes: None (this one's) where the huge-page
     tunable changes nothing, or with ``hugepages`` None and no threshold; else with
-    ``glibc.malloc.hugetlb`` on (``hugepages`` True, or None with a threshold) or off."""
+    ``glibc.malloc.hugetlb`` on or off: as ``hugepages`` says, in place of this process's setting;
+    with None and a threshold, as ``omm-pem train`` would start itself again (on, unless this
+    process's environment sets the tunable)."""
     from .allocator import hugepage_tunables
 
+    replace = hugepages is not None
     if hugepages is None:
         if malloc_mmap_threshold_mb is None:
             return None
         hugepages = True
-    if (value := hugepage_tunables(on=hugepages)) is None:
+    if (value := hugepage_tunables(on=hugepages, replace=replace)) is None:
         return None
     return {**os.environ, "GLIBC_TUNABLES": value}
 
@@ -748,6 +758,8 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         "repeats": repeats,
         "matmul_flops_per_s": rate,
         "model": model,
+        "malloc_hugepages": _process_hugepages(dev),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
     }
     b1 = inference(1, dev, repeats * 3, warmup, **model)
     b128 = inference(128, dev, repeats, warmup, **model)
@@ -787,34 +799,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     runs = 1 if quick else PEAK_RUNS
     steps = 3 if quick else PEAK_STEPS
     result["train_b128_peak_steps"] = steps
-    # The memory-for-time switches: the graph GRUs' gates, then also the refiner's activations,
-    # recomputed in the backward pass; and on a CPU with glibc the low-memory setting, both switches
-    # with malloc mapping large blocks on their own (train.malloc_mmap_threshold_mb), a setting of
-    # the whole process, timed in its own processes, with huge pages as `omm-pem train` has them and,
-    # where they change anything, without. --quick measures the low-memory setting, its memory only.
-    from .allocator import glibc_malloc, hugepage_tunables
-
-    both = {"recompute_gru": True, "recompute_refiner": True}
-    low = {**both, "malloc_mmap_threshold_mb": LOW_MEMORY_MMAP_THRESHOLD_MB}
-    has_low = dev.type == "cpu" and glibc_malloc()
-    if quick:
-        variants = {"low_memory_variant": low} if has_low else {"recompute_variant": both}
-    else:
-        # nn.GRU through autograd, the plain path the lean graph GRUs replace on a CPU
-        plain = {"plain_gru_variant": {"lean_gru": False}} if dev.type == "cpu" else {}
-        # Φ's blocks keeping their inner layers' activations, the plain path the lean blocks replace
-        plain["plain_refiner_variant"] = {"lean_refiner": False}
-        variants = {**plain, "recompute_gru_variant": {"recompute_gru": not model.get("recompute_gru", False)},
-                    "recompute_variant": both, **({"low_memory_variant": low} if has_low else {})}
-        if has_low:
-            variants["allocator_variant"] = {"malloc_mmap_threshold_mb": ALLOCATOR_MMAP_THRESHOLD_MB}
-            variants["recompute_gru_allocator_variant"] = {
-                "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
-        if has_low and hugepage_tunables() is not None:
-            variants["low_memory_no_hugepages_variant"] = {**low, "malloc_hugepages": False}
-            # the defaults with huge pages alone: the heap's pages, faulted in again wherever
-            # glibc returned them to the system between steps, come 2 MB at a time
-            variants["hugepages_variant"] = {"malloc_hugepages": True}
+    variants = _memory_variants(model, dev, quick, result["malloc_hugepages"])
     # the defaults' fresh processes and every variant's in turn, so that their speeds compare
     settings = {"defaults": model, **{k: {**model, **v} for k, v in variants.items()}}
     memory = train_memory_in_turn(128, dev, settings, runs=runs, steps=steps)
@@ -850,10 +835,61 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     return result
 
 
+def _memory_variants(model: dict[str, Any], device: torch.device, quick: bool,
+                    hugepages: bool | None) -> dict[str, dict[str, Any]]:
+    """The settings :func:`run_benchmark` measures beside the defaults (``model``), by their keys in
+    its result (:data:`MEMORY_VARIANTS`): the plain paths the lean ones replace; the memory-for-time
+    switches (the graph GRUs' gates, then also the refiner's activations, recomputed in the backward
+    pass); and on a CPU with glibc the allocator settings (``train.malloc_mmap_threshold_mb``, which
+    hold for a whole process and are timed in their own processes), with huge pages as ``omm-pem
+    train`` has them and, where the tunable decides them, the low-memory setting without them and
+    the defaults the other way round from this process (``hugepages``: what it has, as
+    :func:`_process_hugepages` says). ``quick``: the low-memory setting alone (the switches alone
+    without glibc)."""
+    from .allocator import glibc_malloc, hugepages_on_request
+
+    both = {"recompute_gru": True, "recompute_refiner": True}
+    low = {**both, "malloc_mmap_threshold_mb": LOW_MEMORY_MMAP_THRESHOLD_MB}
+    has_low = device.type == "cpu" and glibc_malloc()
+    if quick:
+        return {"low_memory_variant": low} if has_low else {"recompute_variant": both}
+    # nn.GRU through autograd, the plain path the lean graph GRUs replace on a CPU
+    variants = {"plain_gru_variant": {"lean_gru": False}} if device.type == "cpu" else {}
+    # Φ's blocks keeping their inner layers' activations, the plain path the lean blocks replace
+    variants["plain_refiner_variant"] = {"lean_refiner": False}
+    variants["recompute_gru_variant"] = {"recompute_gru": not model.get("recompute_gru", False)}
+    variants["recompute_variant"] = both
+    if not has_low:
+        return variants
+    variants["low_memory_variant"] = low
+    variants["allocator_variant"] = {"malloc_mmap_threshold_mb": ALLOCATOR_MMAP_THRESHOLD_MB}
+    variants["recompute_gru_allocator_variant"] = {
+        "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
+    if hugepages_on_request():
+        variants["low_memory_no_hugepages_variant"] = {**low, "malloc_hugepages": False}
+        # with huge pages the heap's pages, faulted in again wherever glibc returned them to the
+        # system between steps, come 2 MB at a time
+        if hugepages:
+            variants["no_hugepages_variant"] = {"malloc_hugepages": False}
+        else:
+            variants["hugepages_variant"] = {"malloc_hugepages": True}
+    return variants
+
+
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
 MEMORY_VARIANTS = ("plain_gru_variant", "plain_refiner_variant", "recompute_gru_variant", "recompute_variant",
                    "allocator_variant", "recompute_gru_allocator_variant", "low_memory_variant",
-                   "low_memory_no_hugepages_variant", "hugepages_variant")
+                   "low_memory_no_hugepages_variant", "hugepages_variant", "no_hugepages_variant")
+
+
+def _process_hugepages(device: torch.device) -> bool | None:
+    """Whether this process's malloc asks for transparent huge pages (True), was told not to
+    (False), or neither (None, also where the tunable decides nothing, and on CUDA)."""
+    from .allocator import hugepage_setting, hugepages_on_request
+
+    if device.type != "cpu" or not hugepages_on_request():
+        return None
+    return hugepage_setting()
 
 
 def _whole_process(switches: dict[str, Any]) -> bool:
@@ -868,6 +904,10 @@ def format_report(result: dict[str, Any]) -> str:
              f"matmul rate: {result['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s"]
     lines.append(f"parameters: {result['parameters']:,} (plain heads {result['plain_heads_parameters']:,}); "
                  f"model: {result['model'] or 'the defaults (the paper’s, KIT MoCap sizes)'}")
+    hugepages = result.get("malloc_hugepages")
+    if hugepages is not None:
+        lines.append(f"malloc's huge pages in this process: {'on' if hugepages else 'off'} "
+                     f"(GLIBC_TUNABLES={result.get('glibc_tunables') or ''})")
     lines.append(f"inference: batch 1 {result['infer_b1_ms']:.2f} ms; batch 128 "
                  f"{result['infer_b128_samples_per_s']:.0f} samples/s "
                  f"({result['infer_flops_per_sample'] / 1e6:.1f} MFLOP/sample)")

@@ -246,6 +246,8 @@ def visualize(args: argparse.Namespace) -> int:
 def bench(args: argparse.Namespace) -> int:
     from . import bench as benchmark
 
+    # measured in a process like the one `omm-pem train` would train in with the same config
+    _start_again_with_hugepages(args, "bench", resolve_config(args).train.malloc_hugepages)
     return int(benchmark.run_from_args(args))
 
 

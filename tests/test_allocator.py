@@ -17,6 +17,7 @@ from omm_pem.allocator import (
     _glibc_version,
     glibc_malloc,
     hugepage_mode,
+    hugepage_setting,
     hugepage_tunables,
     map_large_blocks,
 )
@@ -84,6 +85,19 @@ def test_the_tunable_is_added_only_where_it_changes_something() -> None:
     assert hugepage_tunables({"GLIBC_TUNABLES": others}, "madvise") == f"{others}:{HUGEPAGE_TUNABLE}=1"
     assert hugepage_tunables({"GLIBC_TUNABLES": f"{others}:{HUGEPAGE_TUNABLE}=0"}, "madvise") is None  # the user's
     assert hugepage_tunables({}, "always") is None and hugepage_tunables({}, "never") is None
+    # replaced for a comparison of both, the other tunables kept; nothing where it is already so
+    ours = {"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=1:{others}"}
+    assert hugepage_tunables(ours, "madvise", on=False, replace=True) == f"{others}:{HUGEPAGE_TUNABLE}=0"
+    assert hugepage_tunables(ours, "madvise", on=True, replace=True) is None
+    assert hugepage_tunables({}, "madvise", on=False, replace=True) == f"{HUGEPAGE_TUNABLE}=0"
+
+
+def test_the_huge_page_setting_is_read_from_the_tunables() -> None:
+    assert hugepage_setting({}) is None and hugepage_setting({"GLIBC_TUNABLES": "glibc.malloc.arena_max=1"}) is None
+    assert hugepage_setting({"GLIBC_TUNABLES": f"glibc.malloc.arena_max=1:{HUGEPAGE_TUNABLE}=1"}) is True
+    assert hugepage_setting({"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=2"}) is True  # hugetlbfs pages: asked for too
+    assert hugepage_setting({"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=0"}) is False
+    assert hugepage_setting({"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=1:{HUGEPAGE_TUNABLE}=0"}) is False  # the last
 
 
 # A process that starts itself again with the tunable, then maps a 32 MB block on its own: the

@@ -86,6 +86,36 @@ def test_fresh_processes_apply_the_allocator_setting_and_are_timed():
         bench.train_memory(8, torch.device("cpu"), runs=1, steps=1, malloc_mmap_threshold_mb=64, **TINY)
 
 
+def test_the_huge_page_settings_compare_against_this_processs_own(monkeypatch):
+    """A bench started again with huge pages (as ``omm-pem bench`` is, like ``omm-pem train``)
+    measures the defaults without them in fresh processes, and one without them measures the
+    defaults with them; an explicit setting replaces the process's own in its processes' tunables,
+    while a threshold alone keeps it."""
+    import torch
+
+    import omm_pem.allocator as allocator
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(allocator, "hugepage_mode", lambda *a: "madvise")
+    monkeypatch.setattr(allocator, "_glibc_version", lambda libc: (2, 39))
+    monkeypatch.setattr(allocator, "_glibc", lambda: object())
+    own = f"glibc.malloc.arena_max=2:{allocator.HUGEPAGE_TUNABLE}=1"
+    monkeypatch.setenv("GLIBC_TUNABLES", own)
+    assert bench._process_hugepages(cpu) is True and bench._process_hugepages(torch.device("cuda")) is None
+    with_them = bench._memory_variants({}, cpu, quick=False, hugepages=True)
+    assert with_them["no_hugepages_variant"] == {"malloc_hugepages": False} and "hugepages_variant" not in with_them
+    without = bench._memory_variants({}, cpu, quick=False, hugepages=False)
+    assert without["hugepages_variant"] == {"malloc_hugepages": True} and "no_hugepages_variant" not in without
+    assert set(with_them) | set(without) <= set(bench.MEMORY_VARIANTS)  # each has its row on the page
+    assert bench._allocator_env(None, False)["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=0"
+    assert bench._allocator_env(12.0, None) is None  # as `omm-pem train` would: the process's own stands
+    assert bench._allocator_env(12.0, True) is None and bench._allocator_env(None, None) is None
+    monkeypatch.setattr(allocator, "hugepage_mode", lambda *a: "always")  # the tunable decides nothing
+    assert bench._process_hugepages(cpu) is None and bench._allocator_env(None, False) is None
+    assert not {"hugepages_variant", "no_hugepages_variant"} & set(bench._memory_variants({}, cpu, False, None))
+    assert set(bench._memory_variants({}, cpu, quick=True, hugepages=True)) == {"low_memory_variant"}
+
+
 def test_the_settings_fresh_processes_run_in_turn(monkeypatch):
     """One process of each setting per round, the first round watched for the live peak, and each
     setting's result gathered from its own processes only."""
@@ -190,6 +220,9 @@ def test_benchmarks_page_renders_every_section(result, tmp_path):
         ", `train.malloc_mmap_threshold_mb=4`" if glibc_malloc() else "") + (
         f", `GLIBC_TUNABLES={tunable}` |" if tunable else " |")
     assert lean_row in text
+    assert "- malloc: " in text  # the benchmark's own process, which the rows without a tunable share
+    huge = page.render_page({**result, "malloc_hugepages": True, "glibc_tunables": "glibc.malloc.hugetlb=1"})
+    assert "- malloc: with glibc's transparent huge pages (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`)" in huge
     rows = page.targets(result)
     assert len(rows) == 5 and all(isinstance(met, bool) for *_, met in rows)
     # a longer process that climbs past 1 GB fails the memory target however low the shorter ones stayed

@@ -157,6 +157,24 @@ def test_the_main_job_starts_again_with_huge_pages_unless_told_not_to(monkeypatc
     assert cli.main(args) == 0 and calls == [[]]
 
 
+def test_bench_starts_again_with_huge_pages_as_train_would(monkeypatch):
+    """``omm-pem bench`` measures a process like the one ``omm-pem train`` trains in: started again
+    with malloc's huge pages by default, as it is with ``train.malloc_hugepages=false``, and never
+    when ``main`` is called with arguments."""
+    import omm_pem.allocator
+    import omm_pem.bench
+
+    calls = []
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", lambda argv: calls.append("exec"))
+    monkeypatch.setattr(omm_pem.bench, "run_from_args", lambda args: calls.append("bench") or 0)
+    for extra, want in (([], ["exec", "bench"]), (["--set", "train.malloc_hugepages=false"], ["bench"])):
+        calls.clear()
+        monkeypatch.setattr(sys, "argv", ["omm-pem", "bench", "--quick", *extra])
+        assert cli.main() == 0 and calls == want
+    calls.clear()
+    assert cli.main(["bench", "--quick"]) == 0 and calls == ["bench"]
+
+
 def test_evaluate_writes_the_table(workspace, tmp_path, capsys):
     code, out, _ = run(capsys, "evaluate", workspace / "run" / "best.pt", "--rows", "ours", "w/ GT", "--out", tmp_path)
     assert code == 0 and "| Ours |" in out and "| w/ GT |" in out

@@ -166,6 +166,16 @@ def _settings(variant: dict) -> str:
     return ", ".join(parts)
 
 
+def _malloc_text(b: dict) -> str:
+    """The bullet on the benchmark process's allocator."""
+    own = b.get("malloc_hugepages")
+    if own is None:
+        return "glibc's transparent huge pages not asked for either way (or the tunable decides nothing here)."
+    return (f"{'with' if own else 'without'} glibc's transparent huge pages "
+            f"(`GLIBC_TUNABLES={b.get('glibc_tunables') or ''}`)"
+            + ("; `omm-pem bench` starts itself again with them, as `omm-pem train` does." if own else "."))
+
+
 def render_page(b: dict, notes: str | None = None) -> str:
     """The Markdown of docs/benchmarks.md."""
     rate = b["matmul_flops_per_s"]
@@ -179,6 +189,7 @@ def render_page(b: dict, notes: str | None = None) -> str:
         "## How the numbers were made", "",
         f"- Machine: {b['device']}, torch {b['torch']}, {b['threads']} threads; load average (1, 5, 15 min) "
         f"{load} at the start and {load_end} at the end; {b['wall_s']:.0f} s in all.",
+        f"- malloc: {_malloc_text(b)}",
         f"- Model: {b['parameters']:,} parameters ({b.get('model') or DEFAULT_MODEL}); "
         f"the plain-heads ablation {b['plain_heads_parameters']:,}. Batches are random windows with the batch "
         "contract's padding (1 to 8 real objects of 8 slots).",
@@ -223,9 +234,9 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "`omm-pem train` starts itself again with glibc's huge-page tunable where the kernel hands "
               "out transparent huge pages only on request (`train.malloc_hugepages`, on by default; "
               "`omm_pem.allocator.exec_with_hugepages`); the rows show the `GLIBC_TUNABLES` value their "
-              "processes started with (`glibc.malloc.hugetlb=0`: the same setting without huge pages; the "
-              "tunable alone: the defaults as `omm-pem train` runs them). The rows without it, the first "
-              "included, ran without huge pages, in this process and in their fresh ones.",
+              "processes started with where it differs from the benchmark's own (`glibc.malloc.hugetlb=0`: "
+              "without huge pages; `=1`: with them); the rows without one, the first included, ran as the "
+              "benchmark's own process did (above: malloc), in this process and in their fresh ones.",
               "",
               "The defaults and the settings under 1 GB also ran once for longer, in one more fresh process "
               "each: their column gives that process's peak and the step after which its high-water mark "
