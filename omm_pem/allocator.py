@@ -27,8 +27,8 @@ default), glibc 2.35 and later asks for them when started with the tunable
 :func:`exec_with_hugepages` starts the process again with it: ``omm-pem train``, ``omm-pem run``
 and ``omm-pem bench`` do so unless ``train.malloc_hugepages`` is false. It helps without the threshold too: glibc
 gives part of its heap back to the system between training steps, and the next step faults it in
-again (the defaults ran 1.07 to 1.14 times as fast with it in three runs of the benchmark's fresh
-processes, at resident peaks 2 to 35 MB higher). Where THP is ``always`` every mapping gets them
+again (the defaults ran 0.99 to 1.14 times as fast with it in four runs of the benchmark's fresh
+processes, at resident peaks 2 to 56 MB higher). Where THP is ``always`` every mapping gets them
 already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets ``glibc.malloc.hugetlb``
 (set it to 0 to opt out), nothing changes.
 """
@@ -64,9 +64,10 @@ def map_large_blocks(threshold_mb: float) -> bool:
     """Let glibc's malloc map every block of at least ``threshold_mb`` MB (2**20 bytes) on its own.
 
     Args:
-        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 12, with huge pages, keeps
-            batch-128 training of the default model under 1 GB on a 2-core CPU, and 4 with both
-            memory switches lower still (see the FAQ).
+        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; with huge pages, 12 brings
+            batch-128 training of the default model to about 1 GB on a 2-core CPU, 16 with
+            ``model.recompute_gru`` under it, and 4 with both memory switches lower still (see the
+            FAQ).
 
     Returns:
         bool: True when glibc took the setting; False where the C library is not glibc (nothing

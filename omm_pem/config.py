@@ -106,18 +106,18 @@ class TrainConfig:
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
             for some speed (the kernel hands out the mapped blocks' pages afresh at every step).
-            At 12 with huge pages, batch-128 training of the default model peaks near 1 GB on the
-            benchmark's 2-core machine (mostly just under it), and at 16 with
-            ``model.recompute_gru`` about 100 MB lower; the FAQ gives the measured peaks and
-            speeds. None (default): the threshold is left to glibc.
+            At 12 with huge pages, batch-128 training of the default model peaks at about 1 GB on
+            the benchmark's 2-core machine (just under it over twelve steps, at times above it
+            over longer runs), and at 16 with ``model.recompute_gru`` under it with room to spare;
+            the FAQ gives the measured peaks and speeds. None (default): the threshold is left to glibc.
         malloc_hugepages (bool): ``omm-pem train`` starts itself again with glibc's tunable
             ``glibc.malloc.hugetlb=1`` where the kernel gives transparent huge pages only on
             request (:func:`omm_pem.allocator.exec_with_hugepages`): malloc's memory then faults
             in 2 MB at a time instead of 4 kB. glibc returns part of its heap to the system between
             training steps and the next step faults it in again; the blocks mapped on their own
-            (``malloc_mmap_threshold_mb``) fault in at every step. In three runs of the benchmark's
-            fresh processes it gave the defaults 1.07 to 1.14 times their speed, at resident peaks
-            2 to 35 MB higher, and the allocator settings 1.05 to 1.45 times. A
+            (``malloc_mmap_threshold_mb``) fault in at every step. In four runs of the benchmark's
+            fresh processes it gave the defaults 0.99 to 1.14 times their speed, at resident peaks
+            2 to 56 MB higher, and the allocator settings 1.05 to 1.45 times. A
             ``GLIBC_TUNABLES`` that sets the tunable already is left as it is. Default True;
             ``train()`` called from Python never starts a process again.
     """
