@@ -62,10 +62,13 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
+
+if TYPE_CHECKING:
+    from .config import ExperimentConfig
 
 __all__ = ["run_benchmark", "add_arguments", "main", "matmul_rate", "stream_rate", "WeightTraffic", "weight_reading",
            "ROUNDING_TOLERANCE", "data_path", "data_path_fresh_process", "MEMORY_VARIANTS"]
@@ -999,8 +1002,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", default=None, help="also write the results as JSON to FILE")
 
 
-def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``omm-pem bench`` with parsed arguments; ``--preset``/``--config``/``--set`` choose the model."""
+def run_from_args(args: argparse.Namespace, config: ExperimentConfig | None = None) -> int:
+    """Run ``omm-pem bench`` with parsed arguments; ``--preset``/``--config``/``--set`` choose the model
+    (``config``: what they resolve to, where the caller has it already)."""
     model = None
     if hasattr(args, "preset"):  # called through ``omm-pem bench``, with the experiment options
         from dataclasses import asdict
@@ -1009,7 +1013,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         from .cli import resolve_config
         from .model import ForecasterConfig
 
-        config = resolve_config(args)
+        config = resolve_config(args) if config is None else config
         # the model fields, with the sizes the data window fixes (BPS points, frames, slots, classes)
         chosen = asdict(config.model) | architecture(config.to_dict())["model"]
         defaults = asdict(ForecasterConfig())

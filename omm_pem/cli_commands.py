@@ -247,8 +247,9 @@ def bench(args: argparse.Namespace) -> int:
     from . import bench as benchmark
 
     # measured in a process like the one `omm-pem train` would train in with the same config
-    _start_again_with_hugepages(args, "bench", resolve_config(args).train.malloc_hugepages)
-    return int(benchmark.run_from_args(args))
+    config = resolve_config(args)
+    _start_again_with_hugepages(args, "bench", config.train.malloc_hugepages)
+    return int(benchmark.run_from_args(args, config))
 
 
 # -- run ---------------------------------------------------------------------------------------

@@ -166,7 +166,7 @@ def test_bench_starts_again_with_huge_pages_as_train_would(monkeypatch):
 
     calls = []
     monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", lambda argv: calls.append("exec"))
-    monkeypatch.setattr(omm_pem.bench, "run_from_args", lambda args: calls.append("bench") or 0)
+    monkeypatch.setattr(omm_pem.bench, "run_from_args", lambda args, config: calls.append("bench") or 0)
     for extra, want in (([], ["exec", "bench"]), (["--set", "train.malloc_hugepages=false"], ["bench"])):
         calls.clear()
         monkeypatch.setattr(sys, "argv", ["omm-pem", "bench", "--quick", *extra])
@@ -273,7 +273,7 @@ def test_bench_dispatches_to_the_benchmark_module(monkeypatch, capsys):
     import omm_pem.bench as bench
 
     seen = {}
-    monkeypatch.setattr(bench, "run_from_args", lambda args: seen.setdefault("quick", args.quick) and 0)
+    monkeypatch.setattr(bench, "run_from_args", lambda args, config: seen.setdefault("quick", args.quick) and 0)
     code, _, _ = run(capsys, "bench", "--quick")
     assert code == 0 and seen == {"quick": True}
 
