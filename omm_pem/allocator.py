@@ -25,10 +25,10 @@ memory that asks (``/sys/kernel/mm/transparent_hugepage/enabled`` reads ``madvis
 default), glibc 2.35 and later asks for them when started with the tunable
 ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``. A tunable is read once, when the process starts, so
 :func:`exec_with_hugepages` starts the process again with it: ``omm-pem train``, ``omm-pem run``
-and ``omm-pem bench`` do so unless ``train.malloc_hugepages`` is false. It helps without the threshold too: glibc
-gives part of its heap back to the system between training steps, and the next step faults it in
-again (the defaults ran 0.99 to 1.14 times as fast with it in four runs of the benchmark's fresh
-processes, at resident peaks 2 to 56 MB higher). Where THP is ``always`` every mapping gets them
+and ``omm-pem bench`` do so unless ``train.malloc_hugepages`` is false. It helps without the
+threshold too: glibc gives part of its heap back to the system between training steps, and the
+next step faults it in again (the defaults ran 0.99 to 1.14 times as fast with it in four runs of
+the benchmark's fresh processes, at resident peaks 2 to 56 MB higher). Where THP is ``always`` every mapping gets them
 already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets ``glibc.malloc.hugetlb``
 (set it to 0 to opt out), nothing changes.
 """

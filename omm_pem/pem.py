@@ -137,8 +137,9 @@ class _SideLogits(torch.autograd.Function):
         grad_w = g.t() @ act.flatten(0, 1) if ctx.needs_input_grad[3] else None
         grad_b = g.sum(0) if ctx.needs_input_grad[4] else None
         # through the ReLU as PyTorch's threshold_backward: zero where the activation is not positive.
-        # g wᵀ as a broadcast product, not torch.mm: a product over one inner column runs some 100
-        # times below the matrix rate on a CPU, and each entry is the one product g_m w_h either way
+        # g wᵀ as a broadcast product, not torch.mm: over one inner column the matrix product is an
+        # outer product, which the element-wise kernel writes faster on a CPU; each entry is the
+        # one product g_m w_h either way, so the values are the same bit for bit
         d = (g * weight).view(act.shape).masked_fill_(act <= 0, 0.0)
         grad_e = d.sum(1) if ctx.needs_input_grad[0] else None
         grad_s = torch.zeros_like(side_bias).index_add_(0, sample, d) if ctx.needs_input_grad[1] else None
