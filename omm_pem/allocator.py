@@ -113,10 +113,16 @@ def hugepages_on_request(mode: str | None = None) -> bool:
 def hugepage_setting(environ: Mapping[str, str] | None = None) -> bool | None:
     """What ``environ``'s (default ``os.environ``) ``GLIBC_TUNABLES`` sets ``glibc.malloc.hugetlb``
     to: True for a value other than 0, False for 0, None where it does not set it."""
-    environ = os.environ if environ is None else environ
-    values = [item.split("=", 1)[1] for item in environ.get("GLIBC_TUNABLES", "").split(":")
-              if item.split("=", 1)[0] == HUGEPAGE_TUNABLE and "=" in item]
+    values = [value for name, value in _tunables(environ) if name == HUGEPAGE_TUNABLE and value is not None]
     return None if not values else values[-1].strip() != "0"
+
+
+def _tunables(environ: Mapping[str, str] | None) -> list[tuple[str, str | None]]:
+    """``environ``'s (default ``os.environ``) ``GLIBC_TUNABLES`` as (name, value) pairs in order
+    (value None for a name without ``=``)."""
+    text = (os.environ if environ is None else environ).get("GLIBC_TUNABLES", "")
+    return [(item.partition("=")[0], item.partition("=")[2] if "=" in item else None)
+            for item in text.split(":") if item]
 
 
 def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None = None,
@@ -131,14 +137,13 @@ def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None
     stands. With ``replace``, such a setting is replaced by ``on``'s instead (None where it already
     is ``on``'s): for a measurement that compares both.
     """
-    environ = os.environ if environ is None else environ
     if not hugepages_on_request(mode):
         return None
-    current = environ.get("GLIBC_TUNABLES", "")
     setting = hugepage_setting(environ)
     if setting is not None and (not replace or setting == on):
         return None
-    others = [item for item in current.split(":") if item and item.split("=", 1)[0] != HUGEPAGE_TUNABLE]
+    others = [name if value is None else f"{name}={value}" for name, value in _tunables(environ)
+              if name != HUGEPAGE_TUNABLE]
     return ":".join([*others, f"{HUGEPAGE_TUNABLE}={int(on)}"])
 
 
