@@ -109,8 +109,10 @@ class TrainConfig:
             At 12 with huge pages, batch-128 training of the default model peaks at about 1 GB on
             the benchmark's 2-core machine (just under it over twelve steps, at times above it
             over longer runs), and at 16 with ``model.recompute_gru`` under it with room to spare;
-            the FAQ gives the measured peaks and speeds. None (default): the threshold is left to glibc.
-        malloc_hugepages (bool): ``omm-pem train`` starts itself again with glibc's tunable
+            the FAQ gives the measured peaks and speeds. None (default): the threshold is left to
+            glibc.
+        malloc_hugepages (bool): ``omm-pem train`` (and ``omm-pem run`` and ``omm-pem bench``,
+            which measures such a process) starts itself again with glibc's tunable
             ``glibc.malloc.hugetlb=1`` where the kernel gives transparent huge pages only on
             request (:func:`omm_pem.allocator.exec_with_hugepages`): malloc's memory then faults
             in 2 MB at a time instead of 4 kB. glibc returns part of its heap to the system between
