@@ -28,9 +28,9 @@ default), glibc 2.35 and later asks for them when started with the tunable
 and ``omm-pem bench`` do so unless ``train.malloc_hugepages`` is false. It helps without the
 threshold too: glibc gives part of its heap back to the system between training steps, and the
 next step faults it in again (the defaults ran 0.99 to 1.14 times as fast with it in four runs of
-the benchmark's fresh processes, at resident peaks 2 to 56 MB higher). Where THP is ``always`` every mapping gets them
-already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets ``glibc.malloc.hugetlb``
-(set it to 0 to opt out), nothing changes.
+the benchmark's fresh processes, at resident peaks 2 to 56 MB higher). Where THP is ``always``
+every mapping gets them already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets
+``glibc.malloc.hugetlb`` (set it to 0 to opt out), nothing changes.
 """
 
 from __future__ import annotations

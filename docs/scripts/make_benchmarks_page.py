@@ -170,7 +170,8 @@ def _malloc_text(b: dict) -> str:
     """The bullet on the benchmark process's allocator."""
     own = b.get("malloc_hugepages")
     if own is None:
-        return "glibc's transparent huge pages not asked for either way (or the tunable decides nothing here)."
+        return ("glibc's transparent huge pages not asked for either way "
+                "(or the tunable decides nothing here).")
     return (f"{'with' if own else 'without'} glibc's transparent huge pages "
             f"(`GLIBC_TUNABLES={b.get('glibc_tunables') or ''}`)"
             + ("; `omm-pem bench` starts itself again with them, as `omm-pem train` does." if own else "."))
