@@ -1,6 +1,6 @@
 """omm-pem: the Object Motion Module and the Pose Ensemble Module as plug-in components."""
 
-from .allocator import exec_with_hugepages, map_large_blocks
+from .allocator import exec_with_hugepages, hugepage_setting, hugepages_on_request, map_large_blocks
 from .bps import BasisPointSet
 from .checkpoint import load_checkpoint
 from .config import ExperimentConfig, preset
@@ -46,6 +46,8 @@ __all__ = [
     "load_checkpoint",
     "map_large_blocks",
     "exec_with_hugepages",
+    "hugepages_on_request",
+    "hugepage_setting",
     "Batch",
     "validate_batch",
     "BasisPointSet",

@@ -102,17 +102,36 @@ def hugepage_mode(path: Path = _THP_ENABLED) -> str | None:
 
 
 def hugepages_on_request(mode: str | None = None) -> bool:
-    """Whether the tunable decides if malloc gets transparent huge pages: the C library is glibc
-    2.35 or later and the kernel's mode (``mode``, default :func:`hugepage_mode`) is ``"madvise"``
-    (``"always"`` gives them without asking, ``"never"`` not at all)."""
+    """Whether glibc's tunable decides if malloc gets transparent huge pages, so that
+    :func:`exec_with_hugepages` (``train.malloc_hugepages``) changes anything on this machine.
+
+    Args:
+        mode (str | None): the kernel's THP mode; None (default) reads it (:func:`hugepage_mode`).
+
+    Returns:
+        bool: True where the C library is glibc 2.35 or later and the mode is ``"madvise"``;
+        False otherwise (``"always"`` gives huge pages without asking, ``"never"`` not at all).
+    """
     libc = _glibc()
     mode = hugepage_mode() if mode is None else mode
     return libc is not None and mode == "madvise" and _glibc_version(libc) >= (2, 35)
 
 
 def hugepage_setting(environ: Mapping[str, str] | None = None) -> bool | None:
-    """What ``environ``'s (default ``os.environ``) ``GLIBC_TUNABLES`` sets ``glibc.malloc.hugetlb``
-    to: True for a value other than 0, False for 0, None where it does not set it."""
+    """What a process's ``GLIBC_TUNABLES`` sets ``glibc.malloc.hugetlb`` to, the last value
+    winning, as glibc reads it.
+
+    Args:
+        environ (Mapping | None): the environment; None (default) ``os.environ``.
+
+    Returns:
+        bool | None: True for a value other than 0 (huge pages asked for), False for 0, None where
+        the tunable is not set.
+
+    Example:
+        >>> hugepage_setting({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.hugetlb=0"})
+        False
+    """
     values = [value for name, value in _tunables(environ) if name == HUGEPAGE_TUNABLE and value is not None]
     return None if not values else values[-1].strip() != "0"
 
