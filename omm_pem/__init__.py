@@ -1,6 +1,13 @@
 """omm-pem: the Object Motion Module and the Pose Ensemble Module as plug-in components."""
 
-from .allocator import exec_with_hugepages, hugepage_setting, hugepages_on_request, map_large_blocks
+from .allocator import (
+    exec_with_hugepages,
+    exec_with_malloc_tunables,
+    hugepage_setting,
+    hugepages_on_request,
+    malloc_tunables,
+    map_large_blocks,
+)
 from .bps import BasisPointSet
 from .checkpoint import load_checkpoint
 from .config import ExperimentConfig, preset
@@ -46,6 +53,8 @@ __all__ = [
     "load_checkpoint",
     "map_large_blocks",
     "exec_with_hugepages",
+    "exec_with_malloc_tunables",
+    "malloc_tunables",
     "hugepages_on_request",
     "hugepage_setting",
     "Batch",

@@ -16,8 +16,8 @@ return to the heap, few free chunks there are that large. The price is time: the
 zeroed pages for every new mapping. Measured with ``omm-pem bench`` (``low_memory_variant``) and in the FAQ.
 
 The setting holds for the whole process, from the call on; the memory already in the heap stays
-there. It is what ``train.malloc_mmap_threshold_mb`` applies at the start of training. With
-another C library (macOS, musl) nothing is changed and the function returns False.
+there. It is what ``train.malloc_mmap_threshold_mb`` (12 MB by default) applies at the start of
+training. With another C library (macOS, musl) nothing is changed and the function returns False.
 
 **Huge pages.** Most of that price is page faults: the kernel maps a fresh block 4 kB at a time.
 With transparent huge pages (THP) it maps 2 MB at a time. Where the kernel gives them only to
@@ -31,6 +31,18 @@ next step faults it in again (the defaults ran 0.99 to 1.14 times as fast with i
 the benchmark's fresh processes, at resident peaks 2 to 56 MB higher). Where THP is ``always``
 every mapping gets them already; where it is ``never``, or where ``GLIBC_TUNABLES`` already sets
 ``glibc.malloc.hugetlb`` (set it to 0 to opt out), nothing changes.
+
+**The per-thread cache.** glibc 2.26 and later keep up to seven freed chunks of each small size
+(up to 1032 bytes) per thread, in its *tcache*, for the next request of that size. A chunk there
+counts as in use for the heap: it is never merged with its free neighbours. A training step makes
+and frees thousands of small blocks (tensors' C++ objects, autograd's nodes) between its large
+ones, and the cached chunks stay where the large blocks were, so a freed stretch of the heap
+comes back cut into runs too short for the next step's large blocks, and the heap grows. With the
+cache off (``GLIBC_TUNABLES=glibc.malloc.tcache_count=0``) a freed small chunk merges with its
+neighbours again. At the defaults (batch 128, huge pages), that took the resident peak from 1122
+to 1134 MB down to 1006 to 1010 MB at the same speed, and, with the 12 MB threshold, to 887 to
+891 MB (:func:`malloc_tunables`; ``train.malloc_tcache``; the benchmark's ``tcache_variant``).
+A tunable, it too is set when the process starts: :func:`exec_with_malloc_tunables` sets both.
 """
 
 from __future__ import annotations
@@ -46,7 +58,7 @@ from pathlib import Path
 
 __all__ = ["map_large_blocks", "glibc_malloc", "valid_threshold_mb", "MAX_MMAP_THRESHOLD_MB", "hugepage_mode",
            "hugepages_on_request", "hugepage_setting", "hugepage_tunables", "exec_with_hugepages",
-           "HUGEPAGE_TUNABLE"]
+           "HUGEPAGE_TUNABLE", "TCACHE_TUNABLE", "tcache_setting", "malloc_tunables", "exec_with_malloc_tunables"]
 
 #: glibc's largest mmap threshold on 64-bit systems (``DEFAULT_MMAP_THRESHOLD_MAX``, 32 MiB).
 MAX_MMAP_THRESHOLD_MB = 32.0
@@ -57,6 +69,10 @@ _M_MMAP_THRESHOLD = -3  # mallopt's parameter number, from glibc's <malloc.h>
 #: (``madvise(MADV_HUGEPAGE)``) for its heap and its separately mapped blocks.
 HUGEPAGE_TUNABLE = "glibc.malloc.hugetlb"
 
+#: glibc's tunable (2.26 and later) for the number of freed chunks of each small size its per-thread
+#: cache keeps; 0 switches the cache off.
+TCACHE_TUNABLE = "glibc.malloc.tcache_count"
+
 _THP_ENABLED = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 
@@ -64,10 +80,10 @@ def map_large_blocks(threshold_mb: float) -> bool:
     """Let glibc's malloc map every block of at least ``threshold_mb`` MB (2**20 bytes) on its own.
 
     Args:
-        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; with huge pages, 12 brings
-            batch-128 training of the default model to about 1 GB on a 2-core CPU, 16 with
-            ``model.recompute_gru`` under it, and 4 with both memory switches lower still (see the
-            FAQ).
+        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 12 (the default of
+            ``train.malloc_mmap_threshold_mb``), with huge pages and glibc's per-thread cache off,
+            brings batch-128 training of the default model to about 890 MB on a 2-core CPU (about
+            1 GB with the cache on), and 4 with both memory switches lower still (see the FAQ).
 
     Returns:
         bool: True when glibc took the setting; False where the C library is not glibc (nothing
@@ -167,18 +183,73 @@ def hugepage_tunables(environ: Mapping[str, str] | None = None, mode: str | None
 
 
 def exec_with_hugepages(argv: Sequence[str]) -> None:
+    """:func:`exec_with_malloc_tunables` with huge pages alone: glibc's per-thread cache as it is."""
+    exec_with_malloc_tunables(argv, hugepages=True, tcache=True)
+
+
+def tcache_setting(environ: Mapping[str, str] | None = None) -> bool | None:
+    """Whether a process's ``GLIBC_TUNABLES`` leaves glibc's per-thread cache on (True: a count
+    other than 0) or switches it off (False: ``glibc.malloc.tcache_count=0``), the last value
+    winning; None where the tunable is not set.
+
+    Example:
+        >>> tcache_setting({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.tcache_count=0"})
+        False
+    """
+    values = [value for name, value in _tunables(environ) if name == TCACHE_TUNABLE and value is not None]
+    return None if not values else values[-1].strip() != "0"
+
+
+def malloc_tunables(environ: Mapping[str, str] | None = None, mode: str | None = None, hugepages: bool = True,
+                    tcache: bool = False) -> str | None:
+    """The ``GLIBC_TUNABLES`` value that adds to ``environ``'s (default ``os.environ``) what
+    ``omm-pem train`` asks of malloc, where that changes anything; else None.
+
+    Args:
+        environ (Mapping | None): the environment; None (default) ``os.environ``.
+        mode (str | None): the kernel's THP mode; None (default) reads it.
+        hugepages (bool): add ``glibc.malloc.hugetlb=1`` where it gives huge pages
+            (:func:`hugepage_tunables`). Default True.
+        tcache (bool): False (default) adds ``glibc.malloc.tcache_count=0``, glibc's per-thread
+            cache of small freed chunks off, on glibc 2.26 and later; True leaves the cache alone.
+
+    Returns:
+        str | None: the value, the tunables of ``environ`` first; None where nothing is added. A
+        tunable that ``environ`` sets already, to any value, is the user's choice and stays.
+
+    Example:
+        >>> malloc_tunables({}, "never") == ("glibc.malloc.tcache_count=0" if glibc_malloc() else None)
+        True
+    """
+    value = hugepage_tunables(environ, mode) if hugepages else None
+    libc = _glibc()
+    if not tcache and libc is not None and _glibc_version(libc) >= (2, 26) and tcache_setting(environ) is None:
+        base = value if value is not None else (os.environ if environ is None else environ).get("GLIBC_TUNABLES", "")
+        value = ":".join([item for item in base.split(":") if item] + [f"{TCACHE_TUNABLE}=0"])
+    return value
+
+
+def exec_with_malloc_tunables(argv: Sequence[str], hugepages: bool = True, tcache: bool = False) -> None:
     """Start this process again as ``argv`` (``argv[0]``: the executable's path) with
-    :func:`hugepage_tunables` in its environment, where it gives malloc huge pages; otherwise return
-    at once. It says so in one line on stderr. The new process keeps the process id and the rest of
-    the environment, and finds the tunable set, so it does not start again.
+    :func:`malloc_tunables` in its environment, where they change anything; otherwise return at
+    once. It says so in one line on stderr. The new process keeps the process id and the rest of
+    the environment, and finds the tunables set, so it does not start again.
+
+    Args:
+        hugepages (bool): ask for malloc's transparent huge pages. Default True.
+        tcache (bool): keep glibc's per-thread cache of small freed chunks; False (default)
+            switches it off.
 
     Raises:
         OSError: the new process could not start (``os.execve``'s error).
     """
-    value = hugepage_tunables()
+    value = malloc_tunables(hugepages=hugepages, tcache=tcache)
     if value is None:
         return
-    print(f"starting again with GLIBC_TUNABLES={value} (malloc's transparent huge pages)", file=sys.stderr)
+    added = {name for name, _ in _tunables({"GLIBC_TUNABLES": value})} - {name for name, _ in _tunables(None)}
+    what = [text for name, text in ((HUGEPAGE_TUNABLE, "malloc's transparent huge pages"),
+                                    (TCACHE_TUNABLE, "its per-thread cache off")) if name in added]
+    print(f"starting again with GLIBC_TUNABLES={value} ({' and '.join(what)})", file=sys.stderr)
     for stream in (sys.stdout, sys.stderr):  # exec drops what Python has not written yet
         stream.flush()
     os.execve(argv[0], list(argv), {**os.environ, "GLIBC_TUNABLES": value})

@@ -464,14 +464,14 @@ PEAK_RUNS = 3
 LONG_PEAK_STEPS = 40
 
 #: The settings that :func:`run_benchmark` runs for :data:`LONG_PEAK_STEPS` steps too.
-LONG_RUN_SETTINGS = ("defaults", "allocator_variant", "recompute_gru_allocator_variant")
+LONG_RUN_SETTINGS = ("defaults", "tcache_variant", "glibc_threshold_variant", "recompute_gru_allocator_variant")
 
 #: The benchmark's low-memory setting (``low_memory_variant``): both memory switches, and glibc's
 #: malloc mapping every block of at least this many MB on its own (``train.malloc_mmap_threshold_mb``).
 LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
 
-#: The defaults' model with the allocator setting alone (``allocator_variant``): malloc mapping
-#: every block of at least this many MB on its own. It computes what the defaults compute.
+#: The defaults' threshold (``train.malloc_mmap_threshold_mb``): malloc maps every block of at
+#: least this many MB on its own. The ``glibc_threshold_variant`` leaves it to glibc instead.
 ALLOCATOR_MMAP_THRESHOLD_MB = 12.0
 
 #: A setting between the defaults and the low-memory one (``recompute_gru_allocator_variant``): the
@@ -573,23 +573,34 @@ def _memory_plan(setting: dict[str, Any]) -> tuple[float | None, dict[str, str] 
     environment (:func:`_allocator_env`) and the model's switches."""
     config = dict(setting)
     threshold = config.pop("malloc_mmap_threshold_mb", None)
-    return threshold, _allocator_env(threshold, config.pop("malloc_hugepages", None)), config
+    hugepages, tcache = config.pop("malloc_hugepages", None), config.pop("malloc_tcache", None)
+    return threshold, _allocator_env(threshold, hugepages, tcache), config
 
 
-def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool | None) -> dict[str, str] | None:
-    """The environment of a memory measurement's processes: None (this one's) where the huge-page
-    tunable changes nothing, or with ``hugepages`` None and no threshold; else with
-    ``glibc.malloc.hugetlb`` on or off: as ``hugepages`` says, in place of this process's setting;
-    with None and a threshold, as ``omm-pem train`` would start itself again (on, unless this
-    process's environment sets the tunable)."""
-    from .allocator import hugepage_tunables
+def _allocator_env(malloc_mmap_threshold_mb: float | None, hugepages: bool | None,
+                   tcache: bool | None = None) -> dict[str, str] | None:
+    """The environment of a memory measurement's processes: None (this one's) where it needs no
+    change; else this one's with ``GLIBC_TUNABLES`` changed.
+
+    - ``glibc.malloc.hugetlb`` (where it decides anything): on or off as ``hugepages`` says, in
+      place of this process's setting; with None and a threshold, as ``omm-pem train`` would start
+      itself again (on, unless this process's environment sets the tunable); with None and no
+      threshold, as this process has it.
+    - ``glibc.malloc.tcache_count``: with ``tcache`` False 0 (the per-thread cache off), with True
+      not set (glibc's own cache), each in place of this process's setting; None: as this process
+      has it.
+    """
+    from .allocator import TCACHE_TUNABLE, glibc_malloc, hugepage_tunables
 
     replace = hugepages is not None
-    if hugepages is None:
-        if malloc_mmap_threshold_mb is None:
-            return None
-        hugepages = True
-    if (value := hugepage_tunables(on=hugepages, replace=replace)) is None:
+    value = os.environ.get("GLIBC_TUNABLES")
+    if hugepages is not None or malloc_mmap_threshold_mb is not None:
+        huge = hugepage_tunables(on=True if hugepages is None else hugepages, replace=replace)
+        value = huge if huge is not None else value
+    if tcache is not None and glibc_malloc():
+        items = [item for item in (value or "").split(":") if item and item.partition("=")[0] != TCACHE_TUNABLE]
+        value = ":".join(items + ([] if tcache else [f"{TCACHE_TUNABLE}=0"]))
+    if (value or None) == os.environ.get("GLIBC_TUNABLES"):
         return None
     return {**os.environ, "GLIBC_TUNABLES": value}
 
@@ -732,10 +743,18 @@ def data_path(quick: bool) -> dict[str, float]:
 
 def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None = None,
                   repeats: int | None = None, data: bool = True,
-                  model: dict[str, Any] | None = None, compiled: bool | None = None) -> dict[str, Any]:
+                  model: dict[str, Any] | None = None, compiled: bool | None = None,
+                  malloc_mmap_threshold_mb: float | None = ALLOCATOR_MMAP_THRESHOLD_MB,
+                  malloc_tcache: bool = False) -> dict[str, Any]:
     """Run every measurement; return a flat dict with stable keys (see the module docstring).
 
     Args:
+        malloc_mmap_threshold_mb (float | None): the defaults' ``train.malloc_mmap_threshold_mb``:
+            on a CPU with glibc, applied to this process before anything is measured, as
+            ``omm-pem train`` applies it before training, and to the defaults' fresh processes.
+        malloc_tcache (bool): the defaults' ``train.malloc_tcache``, for their fresh processes (this
+            process has what its environment gave it; ``omm-pem bench`` starts itself again as
+            ``omm-pem train`` would).
         compiled (bool | None): also measure :class:`~omm_pem.CompiledForecaster` at batch 1
             (compiling takes minutes); None: unless ``quick``.
         model (dict | None): :class:`~omm_pem.model.ForecasterConfig` fields that replace the
@@ -751,6 +770,11 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     warmup = 1 if quick else 2
     started = time.perf_counter()
     load_start = os.getloadavg()
+    applied = None
+    if dev.type == "cpu" and malloc_mmap_threshold_mb is not None:
+        from .allocator import map_large_blocks
+
+        applied = malloc_mmap_threshold_mb if map_large_blocks(malloc_mmap_threshold_mb) else None
     rate = matmul_rate(dev)
     cpu = f"cpu ({platform.processor() or platform.machine()})"
     result: dict[str, Any] = {
@@ -763,6 +787,7 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
         "model": model,
         "malloc_hugepages": _process_hugepages(dev),
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
+        "malloc_mmap_threshold_mb": applied,
     }
     b1 = inference(1, dev, repeats * 3, warmup, **model)
     b128 = inference(128, dev, repeats, warmup, **model)
@@ -804,13 +829,17 @@ def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None
     result["train_b128_peak_steps"] = steps
     variants = _memory_variants(model, dev, quick, result["malloc_hugepages"])
     # the defaults' fresh processes and every variant's in turn, so that their speeds compare
-    settings = {"defaults": model, **{k: {**model, **v} for k, v in variants.items()}}
+    defaults = {**model, "malloc_mmap_threshold_mb": applied, "malloc_tcache": malloc_tcache}
+    if dev.type != "cpu" or applied is None and malloc_mmap_threshold_mb is not None:
+        defaults = dict(model)  # not glibc, or CUDA: no allocator settings to give
+    settings = {"defaults": defaults, **{k: {**defaults, **v} for k, v in variants.items()}}
     memory = train_memory_in_turn(128, dev, settings, runs=runs, steps=steps)
     if not quick:  # a longer run of the defaults and of the settings under 1 GB
         longer = {name: settings[name] for name in LONG_RUN_SETTINGS if name in settings}
         for name, extra in train_memory_long_run(128, dev, longer).items():
             memory[name].update(extra)
     result.update(memory["defaults"])
+    result["malloc_tcache"] = malloc_tcache if "malloc_tcache" in defaults else None
     for key, switches in variants.items():
         result[key] = {**switches, **memory[key]}
         if quick:
@@ -865,7 +894,10 @@ def _memory_variants(model: dict[str, Any], device: torch.device, quick: bool,
     if not has_low:
         return variants
     variants["low_memory_variant"] = low
-    variants["allocator_variant"] = {"malloc_mmap_threshold_mb": ALLOCATOR_MMAP_THRESHOLD_MB}
+    # the defaults' allocator settings one at a time as glibc has them, and both (glibc as it comes)
+    variants["tcache_variant"] = {"malloc_tcache": True}
+    variants["glibc_threshold_variant"] = {"malloc_mmap_threshold_mb": None}
+    variants["glibc_defaults_variant"] = {"malloc_tcache": True, "malloc_mmap_threshold_mb": None}
     variants["recompute_gru_allocator_variant"] = {
         "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
     if hugepages_on_request():
@@ -881,8 +913,9 @@ def _memory_variants(model: dict[str, Any], device: torch.device, quick: bool,
 
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
 MEMORY_VARIANTS = ("plain_gru_variant", "plain_refiner_variant", "recompute_gru_variant", "recompute_variant",
-                   "allocator_variant", "recompute_gru_allocator_variant", "low_memory_variant",
-                   "low_memory_no_hugepages_variant", "hugepages_variant", "no_hugepages_variant")
+                   "tcache_variant", "glibc_threshold_variant", "glibc_defaults_variant",
+                   "recompute_gru_allocator_variant", "low_memory_variant", "low_memory_no_hugepages_variant",
+                   "hugepages_variant", "no_hugepages_variant")
 
 
 def _process_hugepages(device: torch.device) -> bool | None:
@@ -898,7 +931,7 @@ def _process_hugepages(device: torch.device) -> bool | None:
 def _whole_process(switches: dict[str, Any]) -> bool:
     """Whether a variant's settings hold for a whole process (malloc's), so that only its own fresh
     processes can time it."""
-    return "malloc_mmap_threshold_mb" in switches or "malloc_hugepages" in switches
+    return any(key in switches for key in ("malloc_mmap_threshold_mb", "malloc_tcache", "malloc_hugepages"))
 
 
 def format_report(result: dict[str, Any]) -> str:
@@ -911,6 +944,11 @@ def format_report(result: dict[str, Any]) -> str:
     if hugepages is not None:
         lines.append(f"malloc's huge pages in this process: {'on' if hugepages else 'off'} "
                      f"(GLIBC_TUNABLES={result.get('glibc_tunables') or ''})")
+    if result.get("malloc_mmap_threshold_mb") is not None or result.get("malloc_tcache") is not None:
+        threshold = result.get("malloc_mmap_threshold_mb")
+        lines.append(f"the defaults' allocator: malloc_mmap_threshold_mb={threshold} (in this process and theirs), "
+                     f"malloc_tcache={result.get('malloc_tcache')} (their processes: GLIBC_TUNABLES="
+                     f"{result.get('malloc_hugepages_tunable') or result.get('glibc_tunables') or ''})")
     lines.append(f"inference: batch 1 {result['infer_b1_ms']:.2f} ms; batch 128 "
                  f"{result['infer_b128_samples_per_s']:.0f} samples/s "
                  f"({result['infer_flops_per_sample'] / 1e6:.1f} MFLOP/sample)")
@@ -958,8 +996,10 @@ def format_report(result: dict[str, Any]) -> str:
         if not variant:
             continue
         settings = ("lean_gru", "lean_refiner", "recompute_gru", "recompute_refiner", "malloc_mmap_threshold_mb",
-                    "malloc_hugepages_tunable")
-        switches = ", ".join(f"{k}={variant[k]}" for k in settings if variant.get(k) is not None)
+                    "malloc_tcache", "malloc_hugepages_tunable")
+        # a threshold of None is a setting too: glibc's own
+        switches = ", ".join(f"{k}={variant[k]}" for k in settings
+                             if k in variant and (variant[k] is not None or k == "malloc_mmap_threshold_mb"))
         live = variant.get("train_b128_live_peak_mb")
         speed = ""
         if variant.get("train_b128_samples_per_s") is not None:
@@ -1005,7 +1045,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run_from_args(args: argparse.Namespace, config: ExperimentConfig | None = None) -> int:
     """Run ``omm-pem bench`` with parsed arguments; ``--preset``/``--config``/``--set`` choose the model
     (``config``: what they resolve to, where the caller has it already)."""
-    model = None
+    model, allocator = None, {}
     if hasattr(args, "preset"):  # called through ``omm-pem bench``, with the experiment options
         from dataclasses import asdict
 
@@ -1018,8 +1058,10 @@ def run_from_args(args: argparse.Namespace, config: ExperimentConfig | None = No
         chosen = asdict(config.model) | architecture(config.to_dict())["model"]
         defaults = asdict(ForecasterConfig())
         model = {k: v for k, v in chosen.items() if v != defaults[k]}
+        allocator = {"malloc_mmap_threshold_mb": config.train.malloc_mmap_threshold_mb,
+                     "malloc_tcache": config.train.malloc_tcache}
     result = run_benchmark(args.quick, args.device, args.threads, args.repeats, data=not args.no_data, model=model,
-                           compiled=False if args.no_compile else None)
+                           compiled=False if args.no_compile else None, **allocator)
     print(format_report(result))
     if args.json:
         path = Path(args.json)

@@ -161,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run ``omm-pem`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
 
     Without ``argv`` this is the process's own command line, which ``train`` may start again with
-    malloc's huge pages (see ``train.malloc_hugepages``); with ``argv`` it never does."""
+    malloc's tunables (see ``train.malloc_hugepages`` and ``train.malloc_tcache``); with ``argv``
+    it never does."""
     args = _merged(build_parser().parse_args(argv))
     args.own_command_line = argv is None
     from .cli_commands import COMMANDS

@@ -12,10 +12,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from .cli import resolve_config
+
+if TYPE_CHECKING:
+    from .config import TrainConfig
 
 __all__ = ["COMMANDS", "model_label"]
 
@@ -76,20 +80,23 @@ def _relative_path(seq, fmt: str) -> Path:
 
 
 # -- train -------------------------------------------------------------------------------------
-def _start_again_with_hugepages(args: argparse.Namespace, command: str, wanted: bool) -> None:
-    """Where ``wanted`` (``train.malloc_hugepages``) and this process runs its own command line,
-    start it again with malloc's huge pages (:func:`omm_pem.allocator.exec_with_hugepages`; it
-    returns at once where they change nothing or are set already). The heap glibc gives back
-    between training steps and the blocks it maps on their own fault in again at every step: a
-    page fault per 4 kB, with huge pages per 2 MB."""
-    if not (wanted and getattr(args, "own_command_line", False)):
+def _start_again_with_malloc_tunables(args: argparse.Namespace, command: str, train: TrainConfig) -> None:
+    """Where this process runs its own command line, start it again with the malloc tunables that
+    ``train`` asks for (``train.malloc_hugepages``, ``train.malloc_tcache``;
+    :func:`omm_pem.allocator.exec_with_malloc_tunables`, which returns at once where they change
+    nothing or are set already). With huge pages, the heap glibc gives back between training steps
+    and the blocks it maps on their own fault in 2 MB at a time instead of 4 kB; without the
+    per-thread cache, small freed chunks merge with their neighbours and leave the heap's free
+    space whole for the next step's large blocks."""
+    if not getattr(args, "own_command_line", False) or (not train.malloc_hugepages and train.malloc_tcache):
         return
-    from .allocator import exec_with_hugepages
+    from .allocator import exec_with_malloc_tunables
 
     try:
-        exec_with_hugepages([sys.executable, *sys.orig_argv[1:]])
+        exec_with_malloc_tunables([sys.executable, *sys.orig_argv[1:]], hugepages=train.malloc_hugepages,
+                                  tcache=train.malloc_tcache)
     except OSError as error:
-        print(f"omm-pem {command}: could not start again with malloc's huge pages ({error}); going on without",
+        print(f"omm-pem {command}: could not start again with malloc's tunables ({error}); going on without",
               file=sys.stderr)
 
 
@@ -100,7 +107,7 @@ def train(args: argparse.Namespace) -> int:
     config = resolve_config(args)
     if args.out:
         config = apply_overrides(config, [f"train.out_dir={args.out}"])
-    _start_again_with_hugepages(args, "train", config.train.malloc_hugepages)
+    _start_again_with_malloc_tunables(args, "train", config.train)
     result = run_training(config, resume=args.resume, progress=not args.no_progress)
     last = result.history[-1] if result.history else {}
     print(f"trained {len(result.history)} epochs; validation loss {last.get('val/total', float('nan')):.4g}")
@@ -248,7 +255,7 @@ def bench(args: argparse.Namespace) -> int:
 
     # measured in a process like the one `omm-pem train` would train in with the same config
     config = resolve_config(args)
-    _start_again_with_hugepages(args, "bench", config.train.malloc_hugepages)
+    _start_again_with_malloc_tunables(args, "bench", config.train)
     return int(benchmark.run_from_args(args, config))
 
 
@@ -261,7 +268,7 @@ def run(args: argparse.Namespace) -> int:
     if args.config:
         raise ConfigError("--config: 'run' starts from a preset (--preset quick|tiny|paper); change it with --set")
     preset = args.preset or "quick"
-    _start_again_with_hugepages(args, "run", main_job_config(preset, args.set).train.malloc_hugepages)
+    _start_again_with_malloc_tunables(args, "run", main_job_config(preset, args.set).train)
     run_main_job(args.out, preset=preset, seed=args.seed, device=args.device, resume=args.resume, overrides=args.set)
     return 0
 

@@ -105,21 +105,31 @@ class TrainConfig:
         malloc_mmap_threshold_mb (float | None): glibc only: from the start of training, malloc
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
-            for some speed (the kernel hands out the mapped blocks' pages afresh at every step).
-            At 12 with huge pages, batch-128 training of the default model peaks at about 1 GB on
-            the benchmark's 2-core machine (just under it over twelve steps, at times above it
-            over longer runs), and at 16 with ``model.recompute_gru`` under it with room to spare;
-            the FAQ gives the measured peaks and speeds. None (default): the threshold is left to
-            glibc.
+            for the kernel's zeroing of the mapped blocks' pages at every step. Default 12: with
+            ``malloc_tcache`` off and huge pages, batch-128 training of the default model peaked
+            at 887 to 891 MB on the benchmark's 2-core machine (888 MB over 40 steps), at the
+            speed of glibc's own threshold (the FAQ and the benchmark page give the measured peaks
+            and speeds). None: the threshold is left to glibc, which raises it up to 32 MB as
+            mapped blocks are freed.
+        malloc_tcache (bool): ``omm-pem train`` (and ``omm-pem run`` and ``omm-pem bench``) keeps
+            glibc's per-thread cache of small freed chunks (True), or, by default (False), starts
+            itself again with ``glibc.malloc.tcache_count=0``, the cache off
+            (:func:`omm_pem.allocator.exec_with_malloc_tunables`): cached chunks are never merged
+            with their free neighbours, and left between a step's large blocks they cut the heap's
+            free space into pieces too small for the next step's. Without them the default
+            model's batch-128 peak fell from 1122–1134 MB to 1006–1010 MB (glibc's own threshold)
+            at the same speed. A ``GLIBC_TUNABLES`` that sets the tunable already is left as it is;
+            ``train()`` called from Python never starts a process again (start Python with
+            ``GLIBC_TUNABLES=glibc.malloc.tcache_count=0`` for the same).
         malloc_hugepages (bool): ``omm-pem train`` (and ``omm-pem run`` and ``omm-pem bench``,
             which measures such a process) starts itself again with glibc's tunable
             ``glibc.malloc.hugetlb=1`` where the kernel gives transparent huge pages only on
-            request (:func:`omm_pem.allocator.exec_with_hugepages`): malloc's memory then faults
-            in 2 MB at a time instead of 4 kB. glibc returns part of its heap to the system between
-            training steps and the next step faults it in again; the blocks mapped on their own
-            (``malloc_mmap_threshold_mb``) fault in at every step. In four runs of the benchmark's
-            fresh processes it gave the defaults 0.99 to 1.14 times their speed, at resident peaks
-            2 to 56 MB higher, and the allocator settings 1.05 to 1.45 times. A
+            request (:func:`omm_pem.allocator.exec_with_malloc_tunables`): malloc's memory then
+            faults in 2 MB at a time instead of 4 kB. glibc returns part of its heap to the system
+            between training steps and the next step faults it in again; the blocks mapped on their
+            own (``malloc_mmap_threshold_mb``) fault in at every step. In four runs of the
+            benchmark's fresh processes it gave glibc's own threshold 0.99 to 1.14 times its speed,
+            at resident peaks 2 to 56 MB higher, and the allocator settings 1.05 to 1.45 times. A
             ``GLIBC_TUNABLES`` that sets the tunable already is left as it is. Default True;
             ``train()`` called from Python never starts a process again.
     """
@@ -138,7 +148,8 @@ class TrainConfig:
     log_every: int = 10
     out_dir: str = "runs/default"
     find_unused_parameters: bool = False
-    malloc_mmap_threshold_mb: float | None = None
+    malloc_mmap_threshold_mb: float | None = 12.0
+    malloc_tcache: bool = False
     malloc_hugepages: bool = True
 
     def __post_init__(self) -> None:
@@ -156,8 +167,8 @@ class TrainConfig:
         threshold = self.malloc_mmap_threshold_mb
         _require(threshold is None or valid_threshold_mb(threshold),
                  "train.malloc_mmap_threshold_mb", f"a number in (0, {MAX_MMAP_THRESHOLD_MB:g}] or null", threshold)
-        _require(isinstance(self.malloc_hugepages, bool), "train.malloc_hugepages", "true or false",
-                 self.malloc_hugepages)
+        for name in ("malloc_tcache", "malloc_hugepages"):
+            _require(isinstance(getattr(self, name), bool), f"train.{name}", "true or false", getattr(self, name))
 
 
 @dataclass

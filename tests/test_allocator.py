@@ -1,6 +1,7 @@
 """map_large_blocks: with the threshold fixed, a large block gets its own mapping and leaves the
 process when freed; without it, glibc's risen threshold puts the same block in its heap. And
-exec_with_hugepages: started again with glibc's tunable, a process's mapped blocks get huge pages."""
+exec_with_malloc_tunables: started again with glibc's tunables, a process's mapped blocks get huge
+pages, and its freed small chunks go back to the heap instead of into the per-thread cache."""
 
 from __future__ import annotations
 
@@ -13,13 +14,16 @@ import pytest
 from omm_pem.allocator import (
     HUGEPAGE_TUNABLE,
     MAX_MMAP_THRESHOLD_MB,
+    TCACHE_TUNABLE,
     _glibc,
     _glibc_version,
     glibc_malloc,
     hugepage_mode,
     hugepage_setting,
     hugepage_tunables,
+    malloc_tunables,
     map_large_blocks,
+    tcache_setting,
 )
 
 glibc = pytest.mark.skipif(not glibc_malloc(), reason="the C library is not glibc")
@@ -123,3 +127,65 @@ def test_a_process_started_again_gets_huge_pages_once() -> None:
     assert done.stderr.count("starting again with GLIBC_TUNABLES=") == 1
     huge_kb = int(done.stdout.split("huge ")[1])
     assert huge_kb >= 2048  # at least one 2 MB page behind the block
+
+
+def test_the_tcache_setting_is_read_from_the_tunables() -> None:
+    assert tcache_setting({}) is None and tcache_setting({"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=1"}) is None
+    assert tcache_setting({"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=1:{TCACHE_TUNABLE}=0"}) is False
+    assert tcache_setting({"GLIBC_TUNABLES": f"{TCACHE_TUNABLE}=7"}) is True
+    assert tcache_setting({"GLIBC_TUNABLES": f"{TCACHE_TUNABLE}=0:{TCACHE_TUNABLE}=3"}) is True  # the last
+
+
+@pytest.mark.skipif(not glibc_malloc() or _glibc_version(_glibc()) < (2, 35), reason="needs glibc 2.35 or later")
+def test_the_tunables_are_added_only_where_they_change_something() -> None:
+    off = f"{TCACHE_TUNABLE}=0"
+    assert malloc_tunables({}, "madvise") == f"{HUGEPAGE_TUNABLE}=1:{off}"
+    assert malloc_tunables({}, "never") == off  # no huge pages to ask for; the cache is glibc's either way
+    assert malloc_tunables({}, "madvise", hugepages=False) == off
+    assert malloc_tunables({}, "madvise", tcache=True) == f"{HUGEPAGE_TUNABLE}=1"
+    assert malloc_tunables({}, "never", tcache=True) is None
+    # the user's settings stay, to any value, and the others are kept in front
+    others = "glibc.malloc.arena_max=2"
+    assert malloc_tunables({"GLIBC_TUNABLES": f"{others}:{TCACHE_TUNABLE}=7"}, "madvise") == (
+        f"{others}:{TCACHE_TUNABLE}=7:{HUGEPAGE_TUNABLE}=1")
+    assert malloc_tunables({"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=0"}, "madvise") == f"{HUGEPAGE_TUNABLE}=0:{off}"
+    assert malloc_tunables({"GLIBC_TUNABLES": f"{HUGEPAGE_TUNABLE}=1:{off}"}, "madvise") is None
+
+
+# A process that starts itself again with the tunables, then frees 7 small chunks: with glibc's
+# per-thread cache they stay in it, counted as in use by the heap; without it they return to the
+# heap's free lists. It prints its GLIBC_TUNABLES and the bytes in use before and after the frees.
+TCACHE_PROBE = """
+import ctypes, os, sys
+from omm_pem.allocator import exec_with_malloc_tunables
+
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                 "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+print("run", os.environ.get("GLIBC_TUNABLES", ""), flush=True)
+exec_with_malloc_tunables([sys.executable, *sys.orig_argv[1:]], hugepages=False, tcache=sys.argv[1] == "keep")
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype, libc.malloc.restype, libc.malloc.argtypes = Info, ctypes.c_void_p, (ctypes.c_size_t,)
+libc.free.argtypes = (ctypes.c_void_p,)
+chunks = [libc.malloc(600) for _ in range(14)]  # every other one freed: no two free chunks touch
+before = libc.mallinfo2().uordblks
+for chunk in chunks[::2]:
+    libc.free(chunk)
+print("freed", before - libc.mallinfo2().uordblks)
+"""
+
+
+@pytest.mark.skipif(not glibc_malloc() or _glibc_version(_glibc()) < (2, 26), reason="needs glibc 2.26 or later")
+@pytest.mark.parametrize("mode", ["off", "keep"])
+def test_a_process_started_again_without_the_tcache_returns_small_chunks_to_the_heap(mode) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    done = subprocess.run([sys.executable, "-c", TCACHE_PROBE, mode], capture_output=True, text=True, check=True,
+                          env=env)
+    runs = [line.split(" ", 1)[1] for line in done.stdout.splitlines() if line.startswith("run")]
+    freed = int(done.stdout.split("freed ")[1])
+    if mode == "off":
+        assert runs == ["", f"{TCACHE_TUNABLE}=0"]  # started twice, the second time with the cache off
+        assert freed >= 7 * 600  # the seven chunks are the heap's free space again
+    else:
+        assert runs == [""] and freed == 0  # not started again; the seven chunks sit in the cache

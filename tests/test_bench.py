@@ -13,6 +13,7 @@ import pytest
 from omm_pem import bench
 from omm_pem.allocator import glibc_malloc, hugepage_tunables
 from omm_pem.cli import main
+from omm_pem.config import ExperimentConfig
 
 TINY = dict(node_dim=8, hidden=8, head_hidden=8, refiner_hidden=8, refiner_width=8, bps_size=16, future=3)
 KEYS = ("device", "threads", "infer_b1_ms", "infer_b128_samples_per_s", "train_b128_samples_per_s",
@@ -110,6 +111,16 @@ def test_the_huge_page_settings_compare_against_this_processs_own(monkeypatch):
     assert bench._allocator_env(None, False)["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=0"
     assert bench._allocator_env(12.0, None) is None  # as `omm-pem train` would: the process's own stands
     assert bench._allocator_env(12.0, True) is None and bench._allocator_env(None, None) is None
+    # the per-thread cache off, or glibc's own in place of the process's setting
+    off = f"{allocator.TCACHE_TUNABLE}=0"
+    assert bench._allocator_env(12.0, None, False)["GLIBC_TUNABLES"] == f"{own}:{off}"
+    assert bench._allocator_env(None, None, True) is None  # glibc's own cache: as this process has it
+    monkeypatch.setenv("GLIBC_TUNABLES", f"{own}:{off}")
+    assert bench._allocator_env(None, None, False) is None
+    assert bench._allocator_env(None, None, True)["GLIBC_TUNABLES"] == own
+    no_huge = "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=0"
+    assert bench._allocator_env(None, False, True)["GLIBC_TUNABLES"] == no_huge
+    monkeypatch.setenv("GLIBC_TUNABLES", own)
     monkeypatch.setattr(allocator, "hugepage_mode", lambda *a: "always")  # the tunable decides nothing
     assert bench._process_hugepages(cpu) is None and bench._allocator_env(None, False) is None
     assert not {"hugepages_variant", "no_hugepages_variant"} & set(bench._memory_variants({}, cpu, False, None))
@@ -182,8 +193,8 @@ def test_matmul_rate_counts_two_n_cubed():
 def test_cli_writes_json_with_the_chosen_model(tmp_path, monkeypatch, capsys):
     seen = {}
 
-    def fake(quick, device, threads, repeats, data, model, compiled):
-        seen.update(quick=quick, data=data, model=model, compiled=compiled)
+    def fake(quick, device, threads, repeats, data, model, compiled, **allocator):
+        seen.update(quick=quick, data=data, model=model, compiled=compiled, allocator=allocator)
         return {"fake": 1.0}
 
     monkeypatch.setattr(bench, "run_benchmark", fake)
@@ -191,13 +202,19 @@ def test_cli_writes_json_with_the_chosen_model(tmp_path, monkeypatch, capsys):
     out = tmp_path / "sub" / "bench.json"
     code = main(["bench", "--quick", "--no-data", "--set", "model.hidden=32", "--json", str(out)])
     assert code == 0
-    assert seen == {"quick": True, "data": False, "model": {"hidden": 32}, "compiled": None}
+    # the defaults' allocator settings as `omm-pem train` would have them with the same config
+    train = ExperimentConfig().train
+    assert seen == {"quick": True, "data": False, "model": {"hidden": 32}, "compiled": None,
+                    "allocator": {"malloc_mmap_threshold_mb": train.malloc_mmap_threshold_mb,
+                                  "malloc_tcache": train.malloc_tcache}}
     assert json.loads(out.read_text()) == {"fake": 1.0}
     assert not [p for p in out.parent.iterdir() if p.name.endswith(".tmp")]
     assert main(["bench", "--quick", "--preset", "quick"]) == 0  # a preset alone chooses the model too
     assert seen["model"]["hidden"] == 128 and seen["model"]["bps_size"] == 256
     assert main(["bench"]) == 0 and seen["model"] == {}  # the defaults: the paper's model
     assert main(["bench", "--no-compile"]) == 0 and seen["compiled"] is False
+    assert main(["bench", "--set", "train.malloc_tcache=true", "--set", "train.malloc_mmap_threshold_mb=null"]) == 0
+    assert seen["allocator"] == {"malloc_mmap_threshold_mb": None, "malloc_tcache": True}
 
 
 def test_benchmarks_page_renders_every_section(result, tmp_path):

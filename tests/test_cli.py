@@ -100,7 +100,8 @@ def test_train_with_the_allocator_setting_starts_again_with_huge_pages_once(tmp_
             "--out", str(tmp_path / "run"), "--no-progress"]
     done = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
     assert done.returncode == 0, done.stderr
-    assert done.stderr.count("starting again with GLIBC_TUNABLES=glibc.malloc.hugetlb=1") == 1
+    tunables = "glibc.malloc.hugetlb=1:glibc.malloc.tcache_count=0"
+    assert done.stderr.count(f"starting again with GLIBC_TUNABLES={tunables}") == 1
     assert done.stdout.count("trained 1 epochs") == 1 and (tmp_path / "run" / "best.pt").is_file()
 
 
@@ -109,7 +110,7 @@ def test_main_called_with_arguments_never_starts_the_process_again(monkeypatch, 
     import omm_pem.train
 
     calls = []
-    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", calls.append)
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_malloc_tunables", lambda argv, **kw: calls.append(argv))
     done = types.SimpleNamespace(history=[], best_checkpoint=None, last_checkpoint=None)  # what train() prints
     monkeypatch.setattr(omm_pem.train, "train", lambda config, **kw: calls.append(config) or done)
     argv = ["train", *SMALL, "--set", "train.malloc_mmap_threshold_mb=4", "--out", str(tmp_path), "--no-progress"]
@@ -120,57 +121,72 @@ def test_main_called_with_arguments_never_starts_the_process_again(monkeypatch, 
     assert calls[1] == [sys.executable, *sys.orig_argv[1:]]
 
 
-def test_train_starts_again_with_huge_pages_unless_told_not_to(monkeypatch, tmp_path):
-    """``omm-pem train`` asks for malloc's huge pages by default, without an allocator threshold too;
-    ``train.malloc_hugepages=false`` keeps the process as it is."""
+def _exec_recorder(calls):
+    """A stand-in for ``exec_with_malloc_tunables`` that notes what it was asked for."""
+    return lambda argv, hugepages=True, tcache=False: calls.append(("exec", hugepages, tcache))
+
+
+#: --set options for the allocator tunables, and what ``exec_with_malloc_tunables`` is asked for
+#: (nothing where neither tunable is wanted).
+TUNABLE_CASES = (
+    ([], [("exec", True, False)]),
+    (["train.malloc_hugepages=false"], [("exec", False, False)]),
+    (["train.malloc_tcache=true"], [("exec", True, True)]),
+    (["train.malloc_hugepages=false", "train.malloc_tcache=true"], []),
+)
+
+
+def test_train_starts_again_with_the_malloc_tunables_unless_told_not_to(monkeypatch, tmp_path):
+    """``omm-pem train`` asks for malloc's huge pages and for its per-thread cache off by default;
+    ``train.malloc_hugepages=false`` and ``train.malloc_tcache=true`` leave either alone, and both
+    together keep the process as it is."""
     import omm_pem.allocator
     import omm_pem.train
 
     calls = []
-    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", lambda argv: calls.append("exec"))
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_malloc_tunables", _exec_recorder(calls))
     done = types.SimpleNamespace(history=[], best_checkpoint=None, last_checkpoint=None)
-    monkeypatch.setattr(omm_pem.train, "train",
-                        lambda config, **kw: calls.append(config.train.malloc_hugepages) or done)
-    for extra, want in (([], ["exec", True]), (["--set", "train.malloc_hugepages=false"], [False])):
+    monkeypatch.setattr(omm_pem.train, "train", lambda config, **kw: calls.append("trained") or done)
+    for extra, want in TUNABLE_CASES:
         calls.clear()
-        monkeypatch.setattr(sys, "argv", ["omm-pem", "train", *SMALL, *extra, "--out", str(tmp_path), "--no-progress"])
-        assert cli.main() == 0 and calls == want
+        sets = [a for pair in (("--set", e) for e in extra) for a in pair]
+        monkeypatch.setattr(sys, "argv", ["omm-pem", "train", *SMALL, *sets, "--out", str(tmp_path), "--no-progress"])
+        assert cli.main() == 0 and calls == [*want, "trained"]
 
 
-def test_the_main_job_starts_again_with_huge_pages_unless_told_not_to(monkeypatch, tmp_path):
-    """``omm-pem run`` trains in its own process, so it asks for malloc's huge pages as ``omm-pem
-    train`` does: by default, not with ``train.malloc_hugepages=false``, and never when ``main`` is
-    called with arguments."""
+def test_the_main_job_starts_again_with_the_malloc_tunables_unless_told_not_to(monkeypatch, tmp_path):
+    """``omm-pem run`` trains in its own process, so it asks for malloc's tunables as ``omm-pem
+    train`` does, and never when ``main`` is called with arguments."""
     import omm_pem.allocator
     import omm_pem.pipeline
 
     calls = []
-    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", lambda argv: calls.append("exec"))
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_malloc_tunables", _exec_recorder(calls))
     monkeypatch.setattr(omm_pem.pipeline, "run_main_job", lambda out, **kw: calls.append(kw["overrides"]))
     args = ["run", "--preset", "tiny", "--out", str(tmp_path)]
-    off = ["train.malloc_hugepages=false"]
-    for extra, want in (([], ["exec", []]), (["--set", *off], [off])):
+    for extra, want in TUNABLE_CASES:
         calls.clear()
-        monkeypatch.setattr(sys, "argv", ["omm-pem", *args, *extra])
-        assert cli.main() == 0 and calls == want
+        sets = [a for pair in (("--set", e) for e in extra) for a in pair]
+        monkeypatch.setattr(sys, "argv", ["omm-pem", *args, *sets])
+        assert cli.main() == 0 and calls == [*want, extra]
     calls.clear()
     assert cli.main(args) == 0 and calls == [[]]
 
 
-def test_bench_starts_again_with_huge_pages_as_train_would(monkeypatch):
+def test_bench_starts_again_with_the_malloc_tunables_as_train_would(monkeypatch):
     """``omm-pem bench`` measures a process like the one ``omm-pem train`` trains in: started again
-    with malloc's huge pages by default, as it is with ``train.malloc_hugepages=false``, and never
-    when ``main`` is called with arguments."""
+    with the same malloc tunables, and never when ``main`` is called with arguments."""
     import omm_pem.allocator
     import omm_pem.bench
 
     calls = []
-    monkeypatch.setattr(omm_pem.allocator, "exec_with_hugepages", lambda argv: calls.append("exec"))
+    monkeypatch.setattr(omm_pem.allocator, "exec_with_malloc_tunables", _exec_recorder(calls))
     monkeypatch.setattr(omm_pem.bench, "run_from_args", lambda args, config: calls.append("bench") or 0)
-    for extra, want in (([], ["exec", "bench"]), (["--set", "train.malloc_hugepages=false"], ["bench"])):
+    for extra, want in TUNABLE_CASES:
         calls.clear()
-        monkeypatch.setattr(sys, "argv", ["omm-pem", "bench", "--quick", *extra])
-        assert cli.main() == 0 and calls == want
+        sets = [a for pair in (("--set", e) for e in extra) for a in pair]
+        monkeypatch.setattr(sys, "argv", ["omm-pem", "bench", "--quick", *sets])
+        assert cli.main() == 0 and calls == [*want, "bench"]
     calls.clear()
     assert cli.main(["bench", "--quick"]) == 0 and calls == ["bench"]
 

@@ -59,10 +59,9 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     mmm, tree = b["mmm_parse_mb_per_s"], b["elementtree_parse_mb_per_s"]
     b1, compiled = b["infer_b1_ms"], b.get("infer_b1_compiled_ms")
     b1_text = f"{b1:.1f} ms" if compiled is None else f"{b1:.1f} ms eager, {compiled:.1f} ms compiled"
-    low, mid = b.get("low_memory_variant"), b.get("recompute_gru_allocator_variant")
-    alone = b.get("allocator_variant")
+    low, glibc = b.get("low_memory_variant"), b.get("glibc_defaults_variant")
     settings = [f"{_peak_text(v)} {name}" for name, v in
-                (("with the allocator setting alone", alone), ("with `recompute_gru` and the allocator setting", mid),
+                (("with glibc's malloc as it comes (its per-thread cache, its own threshold)", glibc),
                  ("with the low-memory setting", low)) if v]
     low_text = "" if not settings else f" ({'; '.join(settings)}: below)"
     return [
@@ -160,7 +159,10 @@ def _settings(variant: dict) -> str:
     switches = ("lean_gru", "lean_refiner", "recompute_gru", "recompute_refiner")
     parts = [f"`{k}={variant[k]}`" for k in switches if k in variant]
     if "malloc_mmap_threshold_mb" in variant:
-        parts.append(f"`train.malloc_mmap_threshold_mb={variant['malloc_mmap_threshold_mb']:g}`")
+        threshold = variant["malloc_mmap_threshold_mb"]
+        parts.append(f"`train.malloc_mmap_threshold_mb={'null' if threshold is None else f'{threshold:g}'}`")
+    if "malloc_tcache" in variant:
+        parts.append(f"`train.malloc_tcache={str(variant['malloc_tcache']).lower()}`")
     if variant.get("malloc_hugepages_tunable"):
         parts.append(f"`GLIBC_TUNABLES={variant['malloc_hugepages_tunable']}`")
     return ", ".join(parts)
@@ -170,11 +172,21 @@ def _malloc_text(b: dict) -> str:
     """The bullet on the benchmark process's allocator."""
     own = b.get("malloc_hugepages")
     if own is None:
-        return ("glibc's transparent huge pages not asked for either way "
+        text = ("glibc's transparent huge pages not asked for either way "
                 "(or the tunable decides nothing here).")
-    return (f"{'with' if own else 'without'} glibc's transparent huge pages "
-            f"(`GLIBC_TUNABLES={b.get('glibc_tunables') or ''}`)"
-            + ("; `omm-pem bench` starts itself again with them, as `omm-pem train` does." if own else "."))
+    else:
+        text = (f"{'with' if own else 'without'} glibc's transparent huge pages "
+                f"(`GLIBC_TUNABLES={b.get('glibc_tunables') or ''}`)"
+                + ("; `omm-pem bench` starts itself again with them, as `omm-pem train` does." if own else "."))
+    threshold, tcache = b.get("malloc_mmap_threshold_mb"), b.get("malloc_tcache")
+    if threshold is not None:
+        text += (f" The defaults' threshold `train.malloc_mmap_threshold_mb={threshold:g}` holds in this process "
+                 "and in the defaults' fresh ones.")
+    if tcache is not None:
+        tunables = b.get("malloc_hugepages_tunable") or b.get("glibc_tunables") or ""
+        text += (f" The defaults' fresh processes ran with `train.malloc_tcache={str(tcache).lower()}` "
+                 f"(`GLIBC_TUNABLES={tunables}`).")
+    return text
 
 
 def render_page(b: dict, notes: str | None = None) -> str:
@@ -232,11 +244,13 @@ def render_page(b: dict, notes: str | None = None) -> str:
               "in those fresh processes (the last column, for every row). The fresh processes of all the rows "
               "ran in turn, one of each row per round, so that the last column compares the rows on a host "
               "whose speed drifts. "
-              "`omm-pem train` starts itself again with glibc's huge-page tunable where the kernel hands "
-              "out transparent huge pages only on request (`train.malloc_hugepages`, on by default; "
-              "`omm_pem.allocator.exec_with_hugepages`); the rows show the `GLIBC_TUNABLES` value their "
+              "`omm-pem train` starts itself again with glibc's tunables: its per-thread cache of small freed "
+              "chunks off (`train.malloc_tcache`, off by default) and, where the kernel hands out transparent "
+              "huge pages only on request, huge pages (`train.malloc_hugepages`, on by default; both "
+              "`omm_pem.allocator.exec_with_malloc_tunables`); the rows show the `GLIBC_TUNABLES` value their "
               "processes started with where it differs from the benchmark's own (`glibc.malloc.hugetlb=0`: "
-              "without huge pages; `=1`: with them); the rows without one, the first included, ran as the "
+              "without huge pages; `=1`: with them; `glibc.malloc.tcache_count=0`: the cache off); the rows "
+              "without one, the first included, ran as the "
               "benchmark's own process did (above: malloc), in this process and in their fresh ones.",
               "",
               "The defaults and the settings under 1 GB also ran once for longer, in one more fresh process "
