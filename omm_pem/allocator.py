@@ -16,8 +16,8 @@ return to the heap, few free chunks there are that large. The price is time: the
 zeroed pages for every new mapping. Measured with ``omm-pem bench`` (``low_memory_variant``) and in the FAQ.
 
 The setting holds for the whole process, from the call on; the memory already in the heap stays
-there. It is what ``train.malloc_mmap_threshold_mb`` (12 MB by default) applies at the start of
-training. With another C library (macOS, musl) nothing is changed and the function returns False.
+there. It is what ``train.malloc_mmap_threshold_mb`` applies at the start of training. With
+another C library (macOS, musl) nothing is changed and the function returns False.
 
 **Huge pages.** Most of that price is page faults: the kernel maps a fresh block 4 kB at a time.
 With transparent huge pages (THP) it maps 2 MB at a time. Where the kernel gives them only to
@@ -40,8 +40,9 @@ ones, and the cached chunks stay where the large blocks were, so a freed stretch
 comes back cut into runs too short for the next step's large blocks, and the heap grows. With the
 cache off (``GLIBC_TUNABLES=glibc.malloc.tcache_count=0``) a freed small chunk merges with its
 neighbours again. At the defaults (batch 128, huge pages), that took the resident peak from 1122
-to 1134 MB down to 1006 to 1010 MB at the same speed, and, with the 12 MB threshold, to 887 to
-891 MB (:func:`malloc_tunables`; ``train.malloc_tcache``; the benchmark's ``tcache_variant``).
+to 1134 MB down to 1006 to 1010 MB at the same speed, and, with a 12 MB threshold too, to 887 to
+903 MB, for the threshold's page faults (:func:`malloc_tunables`; ``train.malloc_tcache``; the
+benchmark's ``tcache_variant``).
 A tunable, it too is set when the process starts: :func:`exec_with_malloc_tunables` sets both.
 """
 
@@ -80,10 +81,11 @@ def map_large_blocks(threshold_mb: float) -> bool:
     """Let glibc's malloc map every block of at least ``threshold_mb`` MB (2**20 bytes) on its own.
 
     Args:
-        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 12 (the default of
-            ``train.malloc_mmap_threshold_mb``), with huge pages and glibc's per-thread cache off,
-            brings batch-128 training of the default model to about 890 MB on a 2-core CPU (about
-            1 GB with the cache on), and 4 with both memory switches lower still (see the FAQ).
+        threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 12, with huge pages and
+            glibc's per-thread cache off (``omm-pem train``'s defaults), brings batch-128 training
+            of the default model to about 900 MB on a 2-core CPU, for about a fifth of its speed
+            (about 1 GB with the cache on), and 4 with both memory switches lower still (see the
+            FAQ).
 
     Returns:
         bool: True when glibc took the setting; False where the C library is not glibc (nothing

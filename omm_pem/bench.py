@@ -464,14 +464,14 @@ PEAK_RUNS = 3
 LONG_PEAK_STEPS = 40
 
 #: The settings that :func:`run_benchmark` runs for :data:`LONG_PEAK_STEPS` steps too.
-LONG_RUN_SETTINGS = ("defaults", "tcache_variant", "glibc_threshold_variant", "recompute_gru_allocator_variant")
+LONG_RUN_SETTINGS = ("defaults", "tcache_variant", "allocator_variant", "recompute_gru_allocator_variant")
 
 #: The benchmark's low-memory setting (``low_memory_variant``): both memory switches, and glibc's
 #: malloc mapping every block of at least this many MB on its own (``train.malloc_mmap_threshold_mb``).
 LOW_MEMORY_MMAP_THRESHOLD_MB = 4.0
 
-#: The defaults' threshold (``train.malloc_mmap_threshold_mb``): malloc maps every block of at
-#: least this many MB on its own. The ``glibc_threshold_variant`` leaves it to glibc instead.
+#: The defaults with the allocator setting alone (``allocator_variant``): malloc mapping every block
+#: of at least this many MB on its own. It computes what the defaults compute.
 ALLOCATOR_MMAP_THRESHOLD_MB = 12.0
 
 #: A setting between the defaults and the low-memory one (``recompute_gru_allocator_variant``): the
@@ -744,8 +744,7 @@ def data_path(quick: bool) -> dict[str, float]:
 def run_benchmark(quick: bool = False, device: str = "auto", threads: int | None = None,
                   repeats: int | None = None, data: bool = True,
                   model: dict[str, Any] | None = None, compiled: bool | None = None,
-                  malloc_mmap_threshold_mb: float | None = ALLOCATOR_MMAP_THRESHOLD_MB,
-                  malloc_tcache: bool = False) -> dict[str, Any]:
+                  malloc_mmap_threshold_mb: float | None = None, malloc_tcache: bool = False) -> dict[str, Any]:
     """Run every measurement; return a flat dict with stable keys (see the module docstring).
 
     Args:
@@ -894,10 +893,9 @@ def _memory_variants(model: dict[str, Any], device: torch.device, quick: bool,
     if not has_low:
         return variants
     variants["low_memory_variant"] = low
-    # the defaults' allocator settings one at a time as glibc has them, and both (glibc as it comes)
+    # glibc's per-thread cache on (glibc as it comes), and the threshold alone
     variants["tcache_variant"] = {"malloc_tcache": True}
-    variants["glibc_threshold_variant"] = {"malloc_mmap_threshold_mb": None}
-    variants["glibc_defaults_variant"] = {"malloc_tcache": True, "malloc_mmap_threshold_mb": None}
+    variants["allocator_variant"] = {"malloc_mmap_threshold_mb": ALLOCATOR_MMAP_THRESHOLD_MB}
     variants["recompute_gru_allocator_variant"] = {
         "recompute_gru": True, "malloc_mmap_threshold_mb": RECOMPUTE_GRU_MMAP_THRESHOLD_MB}
     if hugepages_on_request():
@@ -913,9 +911,8 @@ def _memory_variants(model: dict[str, Any], device: torch.device, quick: bool,
 
 #: The keys of the memory-for-time settings in :func:`run_benchmark`'s result, in their order.
 MEMORY_VARIANTS = ("plain_gru_variant", "plain_refiner_variant", "recompute_gru_variant", "recompute_variant",
-                   "tcache_variant", "glibc_threshold_variant", "glibc_defaults_variant",
-                   "recompute_gru_allocator_variant", "low_memory_variant", "low_memory_no_hugepages_variant",
-                   "hugepages_variant", "no_hugepages_variant")
+                   "tcache_variant", "allocator_variant", "recompute_gru_allocator_variant", "low_memory_variant",
+                   "low_memory_no_hugepages_variant", "hugepages_variant", "no_hugepages_variant")
 
 
 def _process_hugepages(device: torch.device) -> bool | None:

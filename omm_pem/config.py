@@ -105,12 +105,14 @@ class TrainConfig:
         malloc_mmap_threshold_mb (float | None): glibc only: from the start of training, malloc
             maps every block of at least this many MB on its own, and a freed one leaves the
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
-            for the kernel's zeroing of the mapped blocks' pages at every step. Default 12: with
-            ``malloc_tcache`` off and huge pages, batch-128 training of the default model peaked
-            at 887 to 891 MB on the benchmark's 2-core machine (888 MB over 40 steps), at the
-            speed of glibc's own threshold (the FAQ and the benchmark page give the measured peaks
-            and speeds). None: the threshold is left to glibc, which raises it up to 32 MB as
-            mapped blocks are freed.
+            for some speed (the kernel hands out the mapped blocks' pages afresh, zeroed, at every
+            step). With ``malloc_tcache`` off and huge pages, batch-128 training of the default
+            model peaked at 892 to 912 MB at 16 and 893 to 903 MB at 12 on the benchmark's 2-core
+            machine, against 1003 to 1011 MB without a threshold, at 0.79 to 0.89 and 0.76 to 0.83
+            times the speed in two rounds (about 21,000 page faults and 0.28 to 0.30 s of system
+            time per step at 12, against 202 to 584 and 0.07 to 0.09 s without);
+            the FAQ and the benchmark page give the measured peaks and speeds. None (default): the
+            threshold is left to glibc, which raises it up to 32 MB as mapped blocks are freed.
         malloc_tcache (bool): ``omm-pem train`` (and ``omm-pem run`` and ``omm-pem bench``) keeps
             glibc's per-thread cache of small freed chunks (True), or, by default (False), starts
             itself again with ``glibc.malloc.tcache_count=0``, the cache off
@@ -148,7 +150,7 @@ class TrainConfig:
     log_every: int = 10
     out_dir: str = "runs/default"
     find_unused_parameters: bool = False
-    malloc_mmap_threshold_mb: float | None = 12.0
+    malloc_mmap_threshold_mb: float | None = None
     malloc_tcache: bool = False
     malloc_hugepages: bool = True
 

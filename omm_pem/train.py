@@ -41,7 +41,7 @@ from .checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from .config import ConfigError, ExperimentConfig, TrainConfig, save_config
+from .config import ConfigError, ExperimentConfig, save_config
 from .data.dataset import make_loader, set_loader_epoch
 from .data.sources import build_datasets, fit_model_config
 from .distributed import (
@@ -64,8 +64,6 @@ RESUMABLE_KEYS = ("train.epochs", "train.patience", "train.num_workers", "train.
                   "train.out_dir", "train.malloc_mmap_threshold_mb", "train.malloc_tcache", "train.malloc_hugepages",
                   "data.root",
                   "eval")  # fmt: skip
-
-_DEFAULT_THRESHOLD_MB = TrainConfig().malloc_mmap_threshold_mb
 
 
 @dataclass
@@ -133,9 +131,7 @@ class _Run:
 
     def __init__(self, config: ExperimentConfig, ctx: DistributedContext, resume: bool, progress: bool) -> None:
         tc, self.ctx, self.progress = config.train, ctx, progress
-        threshold = tc.malloc_mmap_threshold_mb
-        if threshold is not None and not map_large_blocks(threshold) and threshold != _DEFAULT_THRESHOLD_MB:
-            # a threshold asked for where it cannot be had; the default's absence goes without saying
+        if tc.malloc_mmap_threshold_mb is not None and not map_large_blocks(tc.malloc_mmap_threshold_mb):
             warnings.warn("train.malloc_mmap_threshold_mb: not applied, the C library is not glibc", stacklevel=3)
         self.out = Path(tc.out_dir)
         self.last, self.best = self.out / "last.pt", self.out / "best.pt"

@@ -59,9 +59,11 @@ def targets(b: dict) -> list[tuple[str, str, str, bool]]:
     mmm, tree = b["mmm_parse_mb_per_s"], b["elementtree_parse_mb_per_s"]
     b1, compiled = b["infer_b1_ms"], b.get("infer_b1_compiled_ms")
     b1_text = f"{b1:.1f} ms" if compiled is None else f"{b1:.1f} ms eager, {compiled:.1f} ms compiled"
-    low, glibc = b.get("low_memory_variant"), b.get("glibc_defaults_variant")
+    low, mid = b.get("low_memory_variant"), b.get("recompute_gru_allocator_variant")
+    alone, cached = b.get("allocator_variant"), b.get("tcache_variant")
     settings = [f"{_peak_text(v)} {name}" for name, v in
-                (("with glibc's malloc as it comes (its per-thread cache, its own threshold)", glibc),
+                (("with glibc's per-thread cache on (glibc's malloc as it comes)", cached),
+                 ("with the allocator setting", alone), ("with `recompute_gru` and the allocator setting", mid),
                  ("with the low-memory setting", low)) if v]
     low_text = "" if not settings else f" ({'; '.join(settings)}: below)"
     return [
