@@ -83,7 +83,7 @@ def map_large_blocks(threshold_mb: float) -> bool:
     Args:
         threshold_mb (float): in (0, :data:`MAX_MMAP_THRESHOLD_MB`]; 12, with huge pages and
             glibc's per-thread cache off (``omm-pem train``'s defaults), brings batch-128 training
-            of the default model to about 900 MB on a 2-core CPU, for about a fifth of its speed
+            of the default model to about 900 MB on a 2-core CPU, at about 0.8 times its speed
             (about 1 GB with the cache on), and 4 with both memory switches lower still (see the
             FAQ).
 

@@ -943,7 +943,8 @@ def format_report(result: dict[str, Any]) -> str:
                      f"(GLIBC_TUNABLES={result.get('glibc_tunables') or ''})")
     if result.get("malloc_mmap_threshold_mb") is not None or result.get("malloc_tcache") is not None:
         threshold = result.get("malloc_mmap_threshold_mb")
-        lines.append(f"the defaults' allocator: malloc_mmap_threshold_mb={threshold} (in this process and theirs), "
+        where = "glibc's own" if threshold is None else "in this process and theirs"
+        lines.append(f"the defaults' allocator: malloc_mmap_threshold_mb={threshold} ({where}), "
                      f"malloc_tcache={result.get('malloc_tcache')} (their processes: GLIBC_TUNABLES="
                      f"{result.get('malloc_hugepages_tunable') or result.get('glibc_tunables') or ''})")
     lines.append(f"inference: batch 1 {result['infer_b1_ms']:.2f} ms; batch 128 "
