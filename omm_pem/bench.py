@@ -28,7 +28,8 @@ At KIT MoCap sizes with the default model (``ForecasterConfig()``) it measures
   as ``omm-pem train`` would (:func:`omm_pem.allocator.hugepage_tunables`), and, where those
   change anything, the same setting without them, and the defaults the other way round from
   this process (without huge pages where it has them, with them where it has not); also the
-  defaults with a threshold of :data:`ALLOCATOR_MMAP_THRESHOLD_MB` alone, and ``recompute_gru``
+  defaults with glibc's per-thread cache on (``train.malloc_tcache=True``, glibc's malloc as it
+  comes), with a threshold of :data:`ALLOCATOR_MMAP_THRESHOLD_MB` alone, and ``recompute_gru``
   alone with a threshold of :data:`RECOMPUTE_GRU_MMAP_THRESHOLD_MB` (with ``--quick``: the
   low-memory setting alone, memory only);
 - each fast path against the plain path it replaces (whole-window encoding vs step-by-step,
@@ -42,9 +43,11 @@ Every time is the median of repeated runs after warm-up; the thread count is sta
 synchronise the device around each measured region.
 
 ``omm-pem bench`` runs in a process like the one ``omm-pem train`` trains in: it starts itself
-again with malloc's huge pages where they change anything, unless ``train.malloc_hugepages`` is
-false (``--set``) or ``GLIBC_TUNABLES`` sets the tunable already; the result's ``malloc_hugepages``
-says what this process had (None: not asked for either way). :func:`run_benchmark` called from
+again with malloc's tunables where they change anything (glibc's per-thread cache off unless
+``train.malloc_tcache``, huge pages unless ``train.malloc_hugepages`` is false; ``--set``), or
+where ``GLIBC_TUNABLES`` sets them already leaves them; the result's ``malloc_hugepages`` says what
+this process had (None: not asked for either way), ``glibc_tunables`` its tunables, and
+``malloc_tcache`` and ``malloc_mmap_threshold_mb`` the defaults' allocator settings. :func:`run_benchmark` called from
 Python measures the process it is called in.
 """
 
