@@ -150,7 +150,13 @@ def hugepage_setting(environ: Mapping[str, str] | None = None) -> bool | None:
         >>> hugepage_setting({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.hugetlb=0"})
         False
     """
-    values = [value for name, value in _tunables(environ) if name == HUGEPAGE_TUNABLE and value is not None]
+    return _nonzero_setting(HUGEPAGE_TUNABLE, environ)
+
+
+def _nonzero_setting(tunable: str, environ: Mapping[str, str] | None) -> bool | None:
+    """Whether ``environ``'s ``GLIBC_TUNABLES`` sets ``tunable`` to a value other than 0 (its last
+    value, as glibc reads it); None where it is not set."""
+    values = [value for name, value in _tunables(environ) if name == tunable and value is not None]
     return None if not values else values[-1].strip() != "0"
 
 
@@ -198,8 +204,7 @@ def tcache_setting(environ: Mapping[str, str] | None = None) -> bool | None:
         >>> tcache_setting({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.tcache_count=0"})
         False
     """
-    values = [value for name, value in _tunables(environ) if name == TCACHE_TUNABLE and value is not None]
-    return None if not values else values[-1].strip() != "0"
+    return _nonzero_setting(TCACHE_TUNABLE, environ)
 
 
 def malloc_tunables(environ: Mapping[str, str] | None = None, mode: str | None = None, hugepages: bool = True,
