@@ -5,10 +5,11 @@ tensors per step and sequence row, several times the size of the outputs. :func:
 runs the same GRU and keeps, beside the input sequence x, the initial state h⁰ and the outputs
 h¹…h^T, either
 
-- ``keep="gates"``: the four (R, H) tensors per step that the backward pass reads (r, z, n and the
-  n third of ``W_hh h^{t-1} + b_hh``), and no more work; or
+- ``keep="gates"``: the r and z gates of every step, (R, 2H) per step; the backward pass takes the
+  n thirds of both products again, ``W_in x + b_in`` and ``W_hn h^{t-1} + b_hn`` over all steps at
+  once (a third of each product), and n from them; or
 - ``keep="outputs"``: nothing else, recomputing each step's gates from x and the outputs in the
-  backward pass (two more products with the weights, taken over all steps at once).
+  backward pass (both products with the weights again, taken over all steps at once).
 
 With ``gi = W_ih x_t + b_ih`` and ``gh = W_hh h^{t-1} + b_hh``, each split into their r, z, n
 thirds (PyTorch's layout):
@@ -28,7 +29,8 @@ and, for an incoming gradient δ of h^t,
     \partial h^{t-1} = \delta \odot z + \partial gh\, W_{hh}
 
 The weight gradients and ``∂x`` are products taken once over all steps; per step the backward pass
-takes one ``∂gh W_hh`` (and, recomputing, reads the gates of a recomputed ``W_hh h^{t-1}``).
+takes one ``∂gh W_hh`` (and, with ``keep="outputs"``, reads the gates of a recomputed
+``W_hh h^{t-1}``).
 With ``keep="outputs"`` the forward pass is PyTorch's own GRU, so the outputs are bit for bit those
 of ``nn.GRU``; with ``keep="gates"`` it runs the steps of PyTorch's CPU GRU cell in the same order
 (outputs equal to rounding). The gradients agree with autograd through ``nn.GRU`` to rounding
@@ -70,8 +72,8 @@ def gru_sequence(
             contiguous) is read without a copy.
         h0 (Tensor): (1, R, H) initial states.
         keep (str): ``"outputs"`` (default) keeps only ``x``, ``h0`` and the outputs for the
-            backward pass and recomputes the gates there; ``"gates"`` also keeps four (R, T, H)
-            gate tensors and recomputes nothing.
+            backward pass and recomputes the gates there; ``"gates"`` also keeps r and z
+            (R, T, 2H) and recomputes only the n gate's thirds of the two products.
         steps_per_call (int | None): steps per block (the last one takes the rest); None: the
             fewest blocks that keep a block's (steps, R, 3H) products within
             :data:`STEP_BLOCK_BYTES` (at least one step each), their lengths differing by one at most.
@@ -151,7 +153,8 @@ class _RecomputedGRU(torch.autograd.Function):
 
 class _GatesKeptGRU(torch.autograd.Function):
     """x (R, T, I), h0 (1, R, H) and the four GRU tensors -> outputs (R, T, H); keeps x (step-major),
-    h0, the outputs and, per step, r and z (T, R, 2H), n and gh_n (T, R, H each)."""
+    h0, the outputs and, per step, r and z (T, R, 2H). The backward pass takes the n thirds of both
+    products again, for all steps at once, and n from them."""
 
     @staticmethod
     def forward(ctx, x, h0, w_ih, w_hh, b_ih, b_hh):
@@ -161,23 +164,27 @@ class _GatesKeptGRU(torch.autograd.Function):
         # the input products of all steps at once, then per step the recurrent product and the gates
         steps = _step_major(x)
         gi = torch.addmm(b_ih, steps, w_ih.t()).view(T, R, 3 * H)
-        out, n, h_n = x.new_empty(T, R, H), x.new_empty(T, R, H), x.new_empty(T, R, H)
-        rz = x.new_empty(T, R, 2 * H)
+        out, rz = x.new_empty(T, R, H), x.new_empty(T, R, 2 * H)
         h = h0[0]
         for t in range(T):
             gh = torch.addmm(b_hh, h, w_hh.t())  # (R, 3H)
             torch.add(gh[:, : 2 * H], gi[t, :, : 2 * H], out=rz[t]).sigmoid_()
-            h_n[t] = gh[:, 2 * H :]
-            torch.tanh(torch.addcmul(gi[t, :, 2 * H :], gh[:, 2 * H :], rz[t, :, :H]), out=n[t])
-            h = torch.addcmul(n[t], h - n[t], rz[t, :, H:], out=out[t])  # (h - n) z + n
-        ctx.save_for_backward(steps, h0, out, w_ih, w_hh, rz, n, h_n)
+            n = torch.addcmul(gi[t, :, 2 * H :], gh[:, 2 * H :], rz[t, :, :H]).tanh_()
+            h = torch.addcmul(n, h - n, rz[t, :, H:], out=out[t])  # (h - n) z + n
+        ctx.save_for_backward(steps, h0, out, w_ih, w_hh, b_ih, b_hh, rz)
         return out.transpose(0, 1)
 
     @staticmethod
     def backward(ctx, grad_out):
-        steps, h0, out, w_ih, w_hh, rz, n, h_n = ctx.saved_tensors
+        steps, h0, out, w_ih, w_hh, b_ih, b_hh, rz = ctx.saved_tensors
+        T, R, H = out.shape
         prev = torch.cat([h0, out[:-1]])
-        d_gh, d_in, d_h0 = _through_time(grad_out, prev, w_hh, lambda t: (rz[t], n[t], h_n[t]))
+        # n = tanh(gi_n + r gh_n) again, from the n thirds of both products over all steps at once
+        gh_n = torch.addmm(b_hh[2 * H :], prev.view(T * R, H), w_hh[2 * H :].t()).view(T, R, H)
+        n = torch.addmm(b_ih[2 * H :], steps, w_ih[2 * H :].t()).view(T, R, H)
+        n.addcmul_(gh_n, rz[..., :H]).tanh_()
+        d_gh, d_in, d_h0 = _through_time(grad_out, prev, w_hh, lambda t: (rz[t], n[t], gh_n[t]))
+        n = gh_n = None  # freed before the weight gradients (the gates' closure reads these names)
         return _gradients(ctx, steps, prev, w_ih, d_gh, d_in, d_h0)
 
 
