@@ -179,9 +179,12 @@ def test_the_longer_runs_report_their_peak_and_when_it_last_rose(monkeypatch):
 def test_recomputed_work_counts_once_in_the_useful_flops():
     import torch
 
-    plain = bench.train_step(8, torch.device("cpu"), 1, 0, **TINY)
-    lean = bench.train_step(8, torch.device("cpu"), 1, 0, recompute_gru=True, recompute_refiner=True, **TINY)
-    assert lean["flops_per_sample"] == pytest.approx(plain["flops_per_sample"], rel=1e-9)
+    # the plain paths recompute nothing; the defaults' lean GRUs and blocks, and both recomputing
+    # switches, take some products again in the backward pass
+    plain = bench.train_step(8, torch.device("cpu"), 1, 0, lean_gru=False, lean_refiner=False, **TINY)
+    for switches in ({}, {"recompute_gru": True, "recompute_refiner": True}):
+        counted = bench.train_step(8, torch.device("cpu"), 1, 0, **switches, **TINY)
+        assert counted["flops_per_sample"] == pytest.approx(plain["flops_per_sample"], rel=1e-9), switches
 
 
 def test_matmul_rate_counts_two_n_cubed():
