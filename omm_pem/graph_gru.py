@@ -161,10 +161,10 @@ class GraphGRU(nn.Module):
             it is tested against. Default True.
         lean (bool): while training with gradients on a CPU, :meth:`encode` runs the GRU with its
             backward pass written out (:func:`~omm_pem.gru_recompute.gru_sequence`,
-            ``keep="gates"``), which keeps the r and z gates, (R, 2H) per step, and takes n again
-            from a third of each product in the backward pass, instead of the seven (R, H)
-            tensors of ``nn.GRU``'s recorded steps: less than half of the GRU's memory, and
-            faster than ``nn.GRU``. Outputs and gradients equal to rounding (tested). False runs
+            ``keep="gates"``), which keeps the r, z and n gates, (R, 3H) per step, and takes the
+            n third of the recurrent product again in the backward pass, instead of the seven
+            (R, H) tensors of ``nn.GRU``'s recorded steps: less of the GRU's memory at about the
+            same speed. Outputs and gradients equal to rounding (tested). False runs
             ``nn.GRU``, the plain path; on CUDA ``nn.GRU`` (cuDNN's fused GRU) runs either way.
             Under a ``torch.func`` transform (per-sample gradients, say) ``nn.GRU`` runs.
             Default True.

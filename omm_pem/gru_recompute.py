@@ -5,9 +5,9 @@ tensors per step and sequence row, several times the size of the outputs. :func:
 runs the same GRU and keeps, beside the input sequence x, the initial state h⁰ and the outputs
 h¹…h^T, either
 
-- ``keep="gates"``: the r and z gates of every step, (R, 2H) per step; the backward pass takes the
-  n thirds of both products again, ``W_in x + b_in`` and ``W_hn h^{t-1} + b_hn`` over all steps at
-  once (a third of each product), and n from them; or
+- ``keep="gates"``: the r, z and n gates of every step, (R, 3H) per step; the backward pass takes
+  the n third of the recurrent product, ``W_hn h^{t-1} + b_hn``, again over all steps at once (a
+  third of one product); or
 - ``keep="outputs"``: nothing else, recomputing each step's gates from x and the outputs in the
   backward pass (both products with the weights again, taken over all steps at once).
 
@@ -72,8 +72,8 @@ def gru_sequence(
             contiguous) is read without a copy.
         h0 (Tensor): (1, R, H) initial states.
         keep (str): ``"outputs"`` (default) keeps only ``x``, ``h0`` and the outputs for the
-            backward pass and recomputes the gates there; ``"gates"`` also keeps r and z
-            (R, T, 2H) and recomputes only the n gate's thirds of the two products.
+            backward pass and recomputes the gates there; ``"gates"`` also keeps r, z and n
+            (R, T, 3H) and recomputes only the n third of the recurrent product.
         steps_per_call (int | None): steps per block (the last one takes the rest); None: the
             fewest blocks that keep a block's (steps, R, 3H) products within
             :data:`STEP_BLOCK_BYTES` (at least one step each), their lengths differing by one at most.
@@ -153,8 +153,8 @@ class _RecomputedGRU(torch.autograd.Function):
 
 class _GatesKeptGRU(torch.autograd.Function):
     """x (R, T, I), h0 (1, R, H) and the four GRU tensors -> outputs (R, T, H); keeps x (step-major),
-    h0, the outputs and, per step, r and z (T, R, 2H). The backward pass takes the n thirds of both
-    products again, for all steps at once, and n from them."""
+    h0, the outputs and, per step, r and z (T, R, 2H) and n (T, R, H). The backward pass takes the
+    n third of the recurrent product again, for all steps at once."""
 
     @staticmethod
     def forward(ctx, x, h0, w_ih, w_hh, b_ih, b_hh):
@@ -164,27 +164,25 @@ class _GatesKeptGRU(torch.autograd.Function):
         # the input products of all steps at once, then per step the recurrent product and the gates
         steps = _step_major(x)
         gi = torch.addmm(b_ih, steps, w_ih.t()).view(T, R, 3 * H)
-        out, rz = x.new_empty(T, R, H), x.new_empty(T, R, 2 * H)
+        out, n, rz = x.new_empty(T, R, H), x.new_empty(T, R, H), x.new_empty(T, R, 2 * H)
         h = h0[0]
         for t in range(T):
             gh = torch.addmm(b_hh, h, w_hh.t())  # (R, 3H)
             torch.add(gh[:, : 2 * H], gi[t, :, : 2 * H], out=rz[t]).sigmoid_()
-            n = torch.addcmul(gi[t, :, 2 * H :], gh[:, 2 * H :], rz[t, :, :H]).tanh_()
-            h = torch.addcmul(n, h - n, rz[t, :, H:], out=out[t])  # (h - n) z + n
-        ctx.save_for_backward(steps, h0, out, w_ih, w_hh, b_ih, b_hh, rz)
+            torch.tanh(torch.addcmul(gi[t, :, 2 * H :], gh[:, 2 * H :], rz[t, :, :H]), out=n[t])
+            h = torch.addcmul(n[t], h - n[t], rz[t, :, H:], out=out[t])  # (h - n) z + n
+        ctx.save_for_backward(steps, h0, out, w_ih, w_hh, b_hh, rz, n)
         return out.transpose(0, 1)
 
     @staticmethod
     def backward(ctx, grad_out):
-        steps, h0, out, w_ih, w_hh, b_ih, b_hh, rz = ctx.saved_tensors
+        steps, h0, out, w_ih, w_hh, b_hh, rz, n = ctx.saved_tensors
         T, R, H = out.shape
         prev = torch.cat([h0, out[:-1]])
-        # n = tanh(gi_n + r gh_n) again, from the n thirds of both products over all steps at once
+        # gh_n = W_hn h^{t-1} + b_hn again, for every step at once: a third of the recurrent product
         gh_n = torch.addmm(b_hh[2 * H :], prev.view(T * R, H), w_hh[2 * H :].t()).view(T, R, H)
-        n = torch.addmm(b_ih[2 * H :], steps, w_ih[2 * H :].t()).view(T, R, H)
-        n.addcmul_(gh_n, rz[..., :H]).tanh_()
         d_gh, d_in, d_h0 = _through_time(grad_out, prev, w_hh, lambda t: (rz[t], n[t], gh_n[t]))
-        n = gh_n = None  # freed before the weight gradients (the gates' closure reads these names)
+        gh_n = None  # freed before the weight gradients (the gates' closure reads this name)
         return _gradients(ctx, steps, prev, w_ih, d_gh, d_in, d_h0)
 
 

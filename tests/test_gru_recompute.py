@@ -1,10 +1,10 @@
-"""``gru_sequence``: PyTorch's GRU with its backward pass written out, keeping the r and z gates of
-every step (``keep="gates"``) or recomputing all of them (``keep="outputs"``).
+"""``gru_sequence``: PyTorch's GRU with its backward pass written out, keeping the r, z and n gates
+of every step (``keep="gates"``) or recomputing all of them (``keep="outputs"``).
 
 Proven against autograd through ``nn.GRU``: the outputs (bit for bit where recomputing, whose
 forward pass is PyTorch's), the gradients of the input, the initial state and all four weight
 tensors to rounding (and by finite differences in float64); and what it keeps for the backward
-pass is exactly its input, initial state and outputs, and r and z of every step where asked.
+pass is exactly its input, initial state and outputs, and r, z and n of every step where asked.
 """
 
 import functools
@@ -79,8 +79,8 @@ def test_gradients_by_finite_differences(keep):
 
 
 def test_keeps_only_inputs_outputs_and_the_gates_asked_for():
-    """What the point of it is: per row, x, h0 and the outputs, and with ``keep="gates"`` r and z of
-    every step (two gates of H each); never more."""
+    """What the point of it is: per row, x, h0 and the outputs, and with ``keep="gates"`` r, z and n
+    of every step (three gates of H each); never more."""
     R, T, I, H = 4, 9, 6, 5
     gru, x, h0, _ = _case(R, T, I, H, 0)
     params = {p.data_ptr() for p in gru.parameters()}
@@ -98,10 +98,10 @@ def test_keeps_only_inputs_outputs_and_the_gates_asked_for():
         return sum(kept)
 
     assert held(gru_sequence) == R * T * I + R * H + R * T * H
-    assert held(functools.partial(gru_sequence, keep="gates")) == R * T * I + R * H + 3 * R * T * H
+    assert held(functools.partial(gru_sequence, keep="gates")) == R * T * I + R * H + 4 * R * T * H
     assert held(lambda g, a, b: g(a, b)) > 6 * R * T * H  # nn.GRU keeps more for every step
     # in blocks of 4 steps (4, 4, 1): the same, but for the states each block starts from
-    for keep, gates in (("outputs", 0), ("gates", 2)):
+    for keep, gates in (("outputs", 0), ("gates", 3)):
         blocks = functools.partial(gru_sequence, keep=keep, steps_per_call=4)
         assert held(blocks) == R * T * I + 3 * R * H + (1 + gates) * R * T * H
 

@@ -31,7 +31,7 @@ FAST_PATHS = {
     "messages_written_backward": "the dense messages' backward pass written out (two indices per channel "
                                  "kept) against autograd's through them (forward and backward, F_dec's "
                                  "teacher-forced window, batch 128)",
-    "lean_gru_training_pass": "the graph GRU keeping the r and z gates of each step (`lean_gru`) against "
+    "lean_gru_training_pass": "the graph GRU with its backward pass written out (`lean_gru`) against "
                               "autograd through `nn.GRU` (forward and backward, F_dec's teacher-forced "
                               "window, batch 128; a path for memory, not for speed)",
     "refiner_selected_only_eval": "evaluation with Φ for the selected object only against Φ for every "

@@ -44,10 +44,10 @@ class ForecasterConfig:
         pose_table: Φ takes its products with each frame's pose once for all of the frame's
             (side, object) pairs (``PoseEnsembleModule(pose_table=True)``); False repeats them.
         lean_gru: in training on a CPU, the graph GRUs run with their backward pass written out,
-            keeping the r and z gates of each step for it (n is taken again from a third of
-            each product) instead of the seven tensors per step that ``nn.GRU`` records
-            (``GraphGRU(lean=True)``): less memory, and faster than ``nn.GRU``; the results are
-            the same to rounding. False runs ``nn.GRU``.
+            keeping the r, z and n gates of each step for it (the n third of the recurrent
+            product is taken again) instead of the seven tensors per step that ``nn.GRU``
+            records (``GraphGRU(lean=True)``): less memory at about the same speed; the results
+            are the same to rounding. False runs ``nn.GRU``.
         recompute_gru: the graph GRUs keep only their inputs and outputs for the backward pass
             and recompute their gates there (``GraphGRU(recompute=True)``): less memory in
             training for some more time; the results are the same. Off by default: on a GPU,
