@@ -235,8 +235,8 @@ def train_step(batch_size: int, device: torch.device, repeats: int, warmup: int,
             for name, value in zip(parts, (t1 - t0, t2 - t1, t3 - t2), strict=True):
                 parts[name].append(value)
     # Useful FLOPs: what is recomputed in the backward pass (``recompute_gru``, ``recompute_refiner``,
-    # the n gate's products that the lean GRUs take again, the products that Φ's lean blocks take
-    # again) is counted once.
+    # the n third of the recurrent product that the lean GRUs take again, the products that Φ's
+    # lean blocks take again) is counted once.
     switches = [(m, "recompute") for m in model.modules() if isinstance(m, (GraphGRU, GrabNetRefiner))]
     switches += [(m, "lean") for m in model.modules() if isinstance(m, (GraphGRU, ResBlock))]
     flags = [getattr(m, name) for m, name in switches]
