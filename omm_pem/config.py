@@ -107,10 +107,11 @@ class TrainConfig:
             process (:func:`omm_pem.allocator.map_large_blocks`); less resident memory on a CPU,
             for some speed (the kernel hands out the mapped blocks' pages afresh, zeroed, at every
             step). With ``malloc_tcache`` off and huge pages, batch-128 training of the default
-            model peaked at 892 to 912 MB at 16 and 893 to 903 MB at 12 on the benchmark's 2-core
-            machine, against 1003 to 1011 MB without a threshold, at 0.79 to 0.89 and 0.76 to 0.83
-            times the speed in two rounds (about 21,000 page faults and 0.28 to 0.30 s of system
-            time per step at 12, against 202 to 584 and 0.07 to 0.09 s without);
+            model peaked at 865 MB (867 MB over 40 steps) at 12 on the benchmark's 2-core machine,
+            against 962 MB (982 MB) without a threshold, at 0.89 times the speed in the
+            benchmark's fresh processes and 0.76 to 0.83 times when timed step by step (about
+            21,000 page faults and 0.28 to 0.30 s of system time per step at 12, against 202 to
+            584 and 0.07 to 0.09 s without);
             the FAQ and the benchmark page give the measured peaks and speeds. None (default): the
             threshold is left to glibc, which raises it up to 32 MB as mapped blocks are freed.
         malloc_tcache (bool): ``omm-pem train`` (and ``omm-pem run`` and ``omm-pem bench``) keeps
